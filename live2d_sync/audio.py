@@ -1,0 +1,196 @@
+"""Audio in: decoding any common file or byte string to mono float32, and streaming resampling.
+
+Everything downstream works at the model's rate (16 kHz). Resampling goes through
+:class:`Resampler`, a streaming soxr resampler whose output does not depend on how the input
+is chunked, so a file decoded in blocks and a live stream of the same samples give the same
+16 kHz signal, and so the same features and visemes.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import soundfile as sf
+import soxr
+
+MODEL_SAMPLE_RATE = 16000
+MIN_SAMPLE_RATE = 8000
+MAX_SAMPLE_RATE = 192000
+# Decode in blocks of this many seconds so hours-long files never sit in memory whole.
+DECODE_BLOCK_S = 10
+# Peak below this (about -80 dBFS) is digital silence: there is no voice to follow.
+SILENT_PEAK = 1e-4
+
+
+class AudioError(ValueError):
+    """Audio that cannot be used; the message names the file and the problem."""
+
+
+def check_sample_rate(sample_rate: int) -> int:
+    if not isinstance(sample_rate, (int, np.integer)) or isinstance(sample_rate, bool):
+        raise AudioError(f"sample rate must be an integer number of Hz, got {sample_rate!r}")
+    if not MIN_SAMPLE_RATE <= sample_rate <= MAX_SAMPLE_RATE:
+        raise AudioError(f"sample rate {sample_rate} Hz is not supported "
+                         f"({MIN_SAMPLE_RATE}..{MAX_SAMPLE_RATE} Hz)")
+    return int(sample_rate)
+
+
+class Resampler:
+    """Streaming resampler to ``out_rate``; chunking of the input does not change the output."""
+
+    def __init__(self, in_rate: int, out_rate: int = MODEL_SAMPLE_RATE):
+        self.in_rate = check_sample_rate(in_rate)
+        self.out_rate = out_rate
+        self.reset()
+
+    def reset(self) -> None:
+        self._stream = (None if self.in_rate == self.out_rate else
+                        soxr.ResampleStream(self.in_rate, self.out_rate, 1, dtype="float32", quality="HQ"))
+
+    def push(self, samples: np.ndarray, last: bool = False) -> np.ndarray:
+        """(n,) float32 at ``in_rate`` -> (m,) float32 at ``out_rate``."""
+        samples = np.ascontiguousarray(samples, dtype=np.float32)
+        if self._stream is None:
+            return samples
+        return self._stream.resample_chunk(samples, last=last)
+
+
+def to_mono(block: np.ndarray) -> np.ndarray:
+    """(n,) or (n, channels) -> (n,) float32, channels averaged."""
+    block = np.asarray(block, dtype=np.float32)
+    return block if block.ndim == 1 else block.mean(axis=1, dtype=np.float32)
+
+
+def _open_error(path: Path, e: Exception) -> AudioError:
+    if not path.exists():
+        return AudioError(f"{path}: no such file")
+    if path.is_dir():
+        return AudioError(f"{path}: is a folder, not an audio file")
+    if path.stat().st_size == 0:
+        return AudioError(f"{path}: file is empty")
+    return AudioError(f"{path}: not readable audio ({e})")
+
+
+def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[int, Iterator[np.ndarray]]:
+    """(native rate, iterator of mono float32 blocks) for any file soundfile or FFmpeg reads.
+
+    soundfile (libsndfile) covers WAV, FLAC, OGG and MP3; anything else goes through PyAV.
+    """
+    path = Path(path)
+    try:
+        info = sf.info(str(path))
+    except Exception as e:  # libsndfile does not know it: try FFmpeg, else report libsndfile's view
+        try:
+            return _av_blocks(path, block_s)
+        except AudioError:
+            raise
+        except Exception:
+            raise _open_error(path, e) from None
+    rate = info.samplerate
+
+    def gen() -> Iterator[np.ndarray]:
+        try:
+            with sf.SoundFile(str(path)) as f:
+                while True:
+                    block = f.read(rate * block_s, dtype="float32", always_2d=True)
+                    if not len(block):
+                        break
+                    yield to_mono(block)
+        except AudioError:
+            raise
+        except Exception as e:
+            raise AudioError(f"{path}: decoding failed ({e})") from e
+
+    return check_sample_rate(rate), gen()
+
+
+def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
+    import av
+
+    try:
+        container = av.open(str(path))
+        stream = next(s for s in container.streams if s.type == "audio")
+    except StopIteration:
+        raise AudioError(f"{path}: has no audio stream") from None
+    except Exception as e:
+        raise _open_error(path, e) from None
+    rate = stream.codec_context.sample_rate or stream.rate
+    check_sample_rate(rate)
+    resampler = av.AudioResampler(format="flt", layout="mono", rate=rate)
+
+    def gen() -> Iterator[np.ndarray]:
+        pending: list[np.ndarray] = []
+        have = 0
+        try:
+            for frame in container.decode(stream):
+                for out in resampler.resample(frame):
+                    a = out.to_ndarray().reshape(-1).astype(np.float32)
+                    pending.append(a)
+                    have += len(a)
+                    if have >= rate * block_s:
+                        yield np.concatenate(pending)
+                        pending, have = [], 0
+            for out in resampler.resample(None):
+                pending.append(out.to_ndarray().reshape(-1).astype(np.float32))
+        except Exception as e:
+            raise AudioError(f"{path}: decoding failed ({e})") from e
+        finally:
+            container.close()
+        if pending:
+            yield np.concatenate(pending)
+
+    return rate, gen()
+
+
+def load_audio(path: str | Path, sample_rate: int = MODEL_SAMPLE_RATE) -> np.ndarray:
+    """Whole file as (n,) float32 mono at ``sample_rate``. For long files prefer blocks."""
+    rate, blocks = iter_file_blocks(path)
+    rs = Resampler(rate, sample_rate)
+    out = [rs.push(b) for b in blocks]
+    out.append(rs.push(np.zeros(0, np.float32), last=True))
+    audio = np.concatenate(out) if out else np.zeros(0, np.float32)
+    if not len(audio):
+        raise AudioError(f"{path}: contains no audio samples")
+    return audio
+
+
+def decode_audio_bytes(data: bytes, sample_rate: int = MODEL_SAMPLE_RATE, name: str = "upload") -> np.ndarray:
+    """Decode an in-memory audio file (any format soundfile or FFmpeg reads)."""
+    if not data:
+        raise AudioError(f"{name}: file is empty")
+    try:
+        audio, rate = sf.read(io.BytesIO(data), dtype="float32", always_2d=True)
+    except Exception:
+        import tempfile
+
+        # FFmpeg needs a seekable file for some containers; a temporary file is the simple way.
+        with tempfile.NamedTemporaryFile(suffix=Path(name).suffix or ".bin") as tmp:
+            tmp.write(data)
+            tmp.flush()
+            try:
+                return load_audio(tmp.name, sample_rate)
+            except AudioError as e:
+                raise AudioError(str(e).replace(tmp.name, name)) from None
+    rs = Resampler(check_sample_rate(rate), sample_rate)
+    out = np.concatenate([rs.push(to_mono(audio)), rs.push(np.zeros(0, np.float32), last=True)])
+    if not len(out):
+        raise AudioError(f"{name}: contains no audio samples")
+    return out
+
+
+def pcm_to_float(data: bytes, fmt: str) -> np.ndarray:
+    """Little-endian ``pcm16`` or ``f32`` bytes -> (n,) float32 in [-1, 1]."""
+    if fmt == "pcm16":
+        if len(data) % 2:
+            raise AudioError(f"pcm16 data must be a whole number of 2-byte samples, got {len(data)} bytes")
+        return np.frombuffer(data, dtype="<i2").astype(np.float32) / 32768.0
+    if fmt == "f32":
+        if len(data) % 4:
+            raise AudioError(f"f32 data must be a whole number of 4-byte samples, got {len(data)} bytes")
+        x = np.frombuffer(data, dtype="<f4").astype(np.float32)
+        if not np.all(np.isfinite(x)):
+            raise AudioError("f32 data contains NaN or infinite samples")
+        return np.clip(x, -1.0, 1.0)
+    raise AudioError(f"unknown sample format {fmt!r} (use 'pcm16' or 'f32')")

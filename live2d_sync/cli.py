@@ -1,0 +1,200 @@
+"""The ``live2d-sync`` command: export, eval, train, corpus, and the art and server commands."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+# BLAS thread pools spin on idle cores: for many small matrices (one stream's features) they
+# cost more CPU than they save, and the server and batch export parallelise by process instead.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+FPS_CHOICES = (12, 24, 30, 60)
+MOUTH_SETS = ("canonical", "rhubarb", "preston-blair")
+FORMATS = ("json", "tsv", "xml", "dat", "frames")
+
+
+def _fail(msg: str) -> int:
+    print(f"live2d-sync: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def cmd_export(args) -> int:
+    from pathlib import Path
+
+    from .audio import AudioError
+    from .export import EXTENSIONS, export_tree, write_track
+    from .lipsync import track_file
+
+    src = Path(args.input)
+    if src.is_dir():
+        if not args.output:
+            return _fail("exporting a folder needs -o OUT_FOLDER")
+        summary = export_tree(src, args.output, args.format, args.fps, args.mouth_set, args.jobs, args.model,
+                              progress=not args.quiet, force=args.force)
+        print(summary.text())
+        return 1 if summary.failed else 0
+    out = Path(args.output) if args.output else src.with_name(src.stem + EXTENSIONS[args.format])
+    if out.is_dir():
+        out = out / (src.stem + EXTENSIONS[args.format])
+    try:
+        track = track_file(src, args.fps, args.mouth_set, args.model)
+    except (AudioError, FileNotFoundError) as e:
+        return _fail(str(e))
+    write_track(track, out, args.format)
+    if not args.quiet:
+        print(f"wrote {out} ({len(track.viseme)} frames at {args.fps} fps, {args.mouth_set} set, "
+              f"lookahead {track.lookahead_ms:g} ms)")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from pathlib import Path
+
+    from .evaluate import confusion_markdown, confusion_png, evaluate_dir, markdown_table, results_json
+    from .timeline import TimelineConfig
+
+    d = Path(args.dir)
+    if not (d / "manifest.tsv").exists():
+        return _fail(f"{d} is not a corpus folder (no manifest.tsv)")
+    sets = tuple(args.mouth_set) if args.mouth_set else ("rhubarb", "canonical")
+    out = Path(args.out) if args.out else None
+    res = evaluate_dir(d, sets, args.fps, args.model, pred_dir=(out / "tracks") if out else None,
+                       timeline=TimelineConfig(), progress=not args.quiet)
+    print(markdown_table(res, per_clip=not args.no_clips))
+    for ms, r in res.items():
+        print(f"### confusion, {ms} set (rows truth, columns prediction)\n")
+        print(confusion_markdown(r["counts"], r["labels"]) + "\n")
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(results_json(res))
+        (out / "results.md").write_text(markdown_table(res))
+        for ms, r in res.items():
+            confusion_png(r["counts"], r["labels"], out / f"confusion_{ms}.png", f"{d.name}: {ms} set")
+        print(f"wrote {out}/results.json, results.md, confusion_*.png and tracks/<set>/")
+    return 0
+
+
+def cmd_train(args) -> int:
+    try:
+        from .train import TrainConfig, train
+    except ImportError as e:
+        return _fail(f"training needs torch: pip install -e '.[train]' ({e})")
+    from .features import FeatureConfig
+
+    cfg = TrainConfig(hidden_size=args.hidden, delay_hops=args.delay_hops, epochs=args.epochs,
+                      steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
+                      closed_weight=args.closed_weight, threads=args.threads, workers=args.workers,
+                      features=FeatureConfig(cmn_ms=args.cmn_ms))
+    train(args.corpus, args.output, cfg, name=args.name)
+    return 0
+
+
+def cmd_corpus_build(args) -> int:
+    from .corpus import build_corpus
+
+    engines = tuple(args.engines.split(","))
+    rows = build_corpus(args.text, args.output, variants_per_voice=args.variants, engines=engines,
+                        limit=args.limit, jobs=args.jobs, progress=not args.quiet)
+    hours = sum(float(r["duration_s"]) for r in rows) / 3600
+    print(f"{args.output}: {len(rows)} utterances, {hours:.2f} h")
+    return 0
+
+
+def cmd_model(args) -> int:
+    import json
+
+    from .lipsync import LipSync
+    from .model import VisemeModel
+
+    m = VisemeModel(args.model)
+    ls = LipSync(model=m)
+    info = m.info
+    print(json.dumps({"path": str(m.path), "name": info.name, "hidden_size": info.hidden_size,
+                      "delay_hops": info.delay_hops, "lookahead_ms": ls.lookahead_ms,
+                      "features": json.loads(info.features.to_json()), "classes": info.classes,
+                      "training": {k: v for k, v in info.training.items() if k != "history"}}, indent=1))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    default_text = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "text",
+                                "arctic_prompts.txt")
+    p = argparse.ArgumentParser(prog="live2d-sync", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    e = sub.add_parser("export", help="write the viseme track of an audio file or a folder tree")
+    e.add_argument("input", help="audio file (WAV, FLAC, OGG, MP3, ...) or a folder of them")
+    e.add_argument("-o", "--output", help="output file (or folder, for a folder input)")
+    e.add_argument("--format", choices=FORMATS, default="json")
+    e.add_argument("--mouth-set", choices=MOUTH_SETS, default="canonical")
+    e.add_argument("--fps", type=int, choices=FPS_CHOICES, default=24)
+    e.add_argument("--jobs", type=int, default=None, help="worker processes for a folder (default: all cores)")
+    e.add_argument("--model", help="an ONNX model other than the shipped one")
+    e.add_argument("--force", action="store_true", help="redo files whose track already exists")
+    e.add_argument("-q", "--quiet", action="store_true")
+    e.set_defaults(func=cmd_export)
+
+    v = sub.add_parser("eval", help="score the model on a folder of recordings with phone alignments")
+    v.add_argument("dir", help="folder with manifest.tsv, <id>.wav and <id>.phones.tsv")
+    v.add_argument("--mouth-set", action="append", choices=("canonical", "rhubarb"),
+                   help="set(s) to score (default both)")
+    v.add_argument("--fps", type=int, choices=FPS_CHOICES, default=24)
+    v.add_argument("--model")
+    v.add_argument("--out", help="folder for results.json, confusion PNGs and the predicted tracks")
+    v.add_argument("--no-clips", action="store_true", help="only the overall rows")
+    v.add_argument("-q", "--quiet", action="store_true")
+    v.set_defaults(func=cmd_eval)
+
+    t = sub.add_parser("train", help="train a model on corpus folders (needs the 'train' extra)")
+    t.add_argument("corpus", nargs="+")
+    t.add_argument("-o", "--output", required=True, help="ONNX file to write")
+    t.add_argument("--name", default=None)
+    t.add_argument("--hidden", type=int, default=200)
+    t.add_argument("--delay-hops", type=int, default=2)
+    t.add_argument("--epochs", type=int, default=12)
+    t.add_argument("--steps", type=int, default=300, help="steps per epoch")
+    t.add_argument("--batch", type=int, default=24)
+    t.add_argument("--closed-weight", type=float, default=3.0)
+    t.add_argument("--cmn-ms", type=int, default=0)
+    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--workers", type=int, default=1)
+    t.add_argument("--seed", type=int, default=0)
+    t.set_defaults(func=cmd_train)
+
+    c = sub.add_parser("corpus", help="training corpora")
+    csub = c.add_subparsers(dest="corpus_command", required=True, metavar="ACTION")
+    b = csub.add_parser("build", help="render sentences with every synthesizer voice that reports timings")
+    b.add_argument("-o", "--output", required=True)
+    b.add_argument("--text", default=os.path.normpath(default_text), help="sentences (id<TAB>text or lines)")
+    b.add_argument("--engines", default="flite,festival,espeak")
+    b.add_argument("--variants", type=int, default=2, help="rate/pitch settings per sentence and voice")
+    b.add_argument("--limit", type=int, default=None, help="only the first N sentences")
+    b.add_argument("--jobs", type=int, default=None)
+    b.add_argument("-q", "--quiet", action="store_true")
+    b.set_defaults(func=cmd_corpus_build)
+
+    m = sub.add_parser("model", help="show the model's settings, lookahead and training record")
+    m.add_argument("--model")
+    m.set_defaults(func=cmd_model)
+
+    for mod in ("live2d_sync.cli_art", "server.cli"):
+        try:
+            module = __import__(mod, fromlist=["add_commands"])
+        except ImportError:
+            continue
+        module.add_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

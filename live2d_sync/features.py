@@ -1,0 +1,258 @@
+"""Features: 13 MFCC + log-energy and their deltas (28 values) every 10 ms, computed as a stream.
+
+There is one implementation, :class:`FeatureStream`; the offline :func:`compute_features` is the
+stream fed everything at once. Every per-frame operation is row-independent and the recursive
+parts (pre-emphasis, mean normalisation) carry their state explicitly, so chunking the input
+never changes a value: training, files and live streams compute the same numbers.
+
+Frame ``i`` describes hop ``i``, the 10 ms from ``i * hop_ms`` to ``(i + 1) * hop_ms``; its
+25 ms analysis window is centred on the middle of that hop (the stream starts with
+``win - hop / 2`` of zero padding, so the first hop has a full window).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.signal import lfilter
+
+N_STATIC = 14  # 13 MFCC + log-energy
+LOG_ENERGY_INDEX = 13
+# Floors keep log() finite on digital silence (-100 dB of a full-scale frame's energy).
+POWER_FLOOR = 1e-10
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Feature settings; saved in the model's metadata so inference computes what training did."""
+
+    sample_rate: int = 16000
+    win_ms: int = 25
+    hop_ms: int = 10
+    n_fft: int = 512
+    n_mels: int = 40
+    n_mfcc: int = 13
+    # The band below 100 Hz carries room rumble and mains hum, not mouth shape (some real
+    # recordings are louder there in pauses than in speech); above 7.6 kHz phone mics roll off.
+    fmin_hz: int = 100
+    fmax_hz: int = 7600
+    preemphasis: float = 0.97
+    # Half-width of the delta regression: each frame's deltas need this many later frames, so
+    # it is part of the algorithmic lookahead.
+    delta_frames: int = 2
+    # Causal cepstral mean normalisation time constant (0 = off): removes the microphone's and
+    # room's fixed colouring, which synthetic training voices do not share.
+    cmn_ms: int = 0
+    # Starting point of the running mean (the training data's mean cepstrum), per MFCC.
+    cmn_init: tuple[float, ...] = field(default_factory=tuple)
+
+    @property
+    def win(self) -> int:
+        return self.sample_rate * self.win_ms // 1000
+
+    @property
+    def hop(self) -> int:
+        return self.sample_rate * self.hop_ms // 1000
+
+    @property
+    def dim(self) -> int:
+        return 2 * (self.n_mfcc + 1)
+
+    @property
+    def left_pad(self) -> int:
+        """Zero samples before the audio so window ``i`` is centred on the middle of hop ``i``."""
+        return self.win // 2 - self.hop // 2
+
+    @property
+    def lookahead_ms(self) -> float:
+        """Audio after a hop's centre that its feature vector needs: half a window plus deltas."""
+        return self.win_ms / 2 + self.delta_frames * self.hop_ms
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, s: str) -> "FeatureConfig":
+        d = json.loads(s)
+        d["cmn_init"] = tuple(d.get("cmn_init", ()))
+        return cls(**d)
+
+
+def mel_filterbank(cfg: FeatureConfig) -> np.ndarray:
+    """(n_mels, n_fft // 2 + 1) triangular filters, HTK mel scale, float64."""
+    def hz_to_mel(f):
+        return 2595.0 * np.log10(1.0 + np.asarray(f, dtype=np.float64) / 700.0)
+
+    def mel_to_hz(m):
+        return 700.0 * (10.0 ** (np.asarray(m) / 2595.0) - 1.0)
+
+    edges = mel_to_hz(np.linspace(hz_to_mel(cfg.fmin_hz), hz_to_mel(cfg.fmax_hz), cfg.n_mels + 2))
+    bins = np.fft.rfftfreq(cfg.n_fft, 1.0 / cfg.sample_rate)
+    fb = np.zeros((cfg.n_mels, len(bins)))
+    for m in range(cfg.n_mels):
+        lo, mid, hi = edges[m], edges[m + 1], edges[m + 2]
+        up = (bins - lo) / (mid - lo)
+        down = (hi - bins) / (hi - mid)
+        fb[m] = np.maximum(0.0, np.minimum(up, down))
+    return fb
+
+
+def dct_matrix(n_mfcc: int, n_mels: int) -> np.ndarray:
+    """(n_mels, n_mfcc) orthonormal DCT-II basis."""
+    n = np.arange(n_mels)[:, None]
+    k = np.arange(n_mfcc)[None, :]
+    m = np.cos(np.pi / n_mels * (n + 0.5) * k) * np.sqrt(2.0 / n_mels)
+    m[:, 0] /= np.sqrt(2.0)
+    return m
+
+
+def _rowwise_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b whose rows do not depend on how many rows ``a`` has.
+
+    BLAS picks different kernels (and summation orders) for one row and for many, which would
+    make a value depend on the chunk it was computed in. Padding to a fixed block of rows
+    keeps every call on the same kernel.
+    """
+    block = 64
+    n = len(a)
+    if n % block == 0 and n:
+        return a @ b
+    pad = np.zeros(((n // block + 1) * block, a.shape[1]), dtype=a.dtype)
+    pad[:n] = a
+    return (pad @ b)[:n]
+
+
+class FeatureStream:
+    """Incremental feature extractor: push 16 kHz samples, get the feature frames that are final.
+
+    A frame is final once the audio its window and its deltas need has arrived; ``flush`` ends
+    the stream, zero-padding the last window and repeating the last frame for the deltas.
+    """
+
+    def __init__(self, cfg: FeatureConfig = FeatureConfig()):
+        self.cfg = cfg
+        self._window = np.hamming(cfg.win).astype(np.float64)
+        self._mel = mel_filterbank(cfg).T.copy()
+        self._dct = dct_matrix(cfg.n_mfcc, cfg.n_mels)
+        if cfg.cmn_ms:
+            alpha = 1.0 - np.exp(-cfg.hop_ms / cfg.cmn_ms)
+            self._cmn_b, self._cmn_a = np.array([alpha]), np.array([1.0, alpha - 1.0])
+        self.reset()
+
+    def reset(self) -> None:
+        cfg = self.cfg
+        self._prev = 0.0                                      # last raw sample, for pre-emphasis
+        self._buf = np.zeros(cfg.left_pad, dtype=np.float64)  # pre-emphasised, not yet framed
+        self._samples_in = 0
+        self._static_done = 0                                 # static frames computed
+        self._emitted = 0                                     # feature frames returned
+        self._hist = np.zeros((0, N_STATIC))                  # statics still needed for deltas
+        self._hist_start = 0                                  # frame index of _hist[0]
+        if cfg.cmn_ms:
+            init = np.asarray(cfg.cmn_init or np.zeros(cfg.n_mfcc), dtype=np.float64)
+            self._cmn_zi = ((1.0 - self._cmn_b[0]) * init)[None, :]  # (filter order 1, n_mfcc)
+        self.finished = False
+
+    @property
+    def frames_emitted(self) -> int:
+        return self._emitted
+
+    def _static(self, frames: np.ndarray) -> np.ndarray:
+        """(n, win) pre-emphasised samples -> (n, 14) MFCC + log-energy."""
+        energy = np.log(np.maximum(np.einsum("ij,ij->i", frames, frames), POWER_FLOOR))
+        spec = np.fft.rfft(frames * self._window, n=self.cfg.n_fft, axis=1)
+        power = spec.real ** 2 + spec.imag ** 2
+        logmel = np.log(np.maximum(_rowwise_matmul(power, self._mel), POWER_FLOOR))
+        mfcc = _rowwise_matmul(logmel, self._dct)
+        return np.concatenate([mfcc, energy[:, None]], axis=1)
+
+    def _frames_from_buffer(self, n_total_frames: int) -> np.ndarray:
+        """Compute statics for frames up to ``n_total_frames`` from the buffer."""
+        cfg = self.cfg
+        n_new = n_total_frames - self._static_done
+        if n_new <= 0:
+            return np.zeros((0, N_STATIC))
+        view = np.lib.stride_tricks.sliding_window_view(self._buf, cfg.win)[::cfg.hop][:n_new]
+        out = self._static(np.ascontiguousarray(view))
+        self._buf = self._buf[n_new * cfg.hop:]
+        self._static_done = n_total_frames
+        return out
+
+    def _deltas_upto(self, new_static: np.ndarray, n_final: int, n_known: int | None) -> np.ndarray:
+        """Append statics; return feature rows for frames [emitted, n_final).
+
+        ``n_known`` is the total frame count once the stream has ended (for edge repetition).
+        """
+        cfg, d = self.cfg, self.cfg.delta_frames
+        self._hist = np.concatenate([self._hist, new_static]) if len(new_static) else self._hist
+        if n_final <= self._emitted:
+            return np.zeros((0, cfg.dim), dtype=np.float32)
+        idx = np.arange(self._emitted, n_final)
+        last = (n_known if n_known is not None else self._static_done) - 1
+
+        def at(offset):
+            j = np.clip(idx + offset, 0, last) - self._hist_start
+            return self._hist[j]
+
+        num = np.zeros((len(idx), N_STATIC))
+        for n in range(1, d + 1):
+            num += n * (at(n) - at(-n))
+        delta = num / (2.0 * sum(n * n for n in range(1, d + 1))) if d else np.zeros_like(num)
+        static = at(0).copy()
+        if cfg.cmn_ms:
+            mean, zi = lfilter(self._cmn_b, self._cmn_a, static[:, :cfg.n_mfcc], axis=0,
+                               zi=self._cmn_zi)
+            self._cmn_zi = zi
+            static[:, :cfg.n_mfcc] -= mean
+        self._emitted = n_final
+        keep_from = max(0, n_final - d - self._hist_start)
+        self._hist = self._hist[keep_from:]
+        self._hist_start += keep_from
+        return np.concatenate([static, delta], axis=1).astype(np.float32)
+
+    def push(self, samples: np.ndarray) -> np.ndarray:
+        """(n,) float32 at ``cfg.sample_rate`` -> (m, 28) float32 feature frames now final."""
+        if self.finished:
+            raise RuntimeError("stream was flushed; call reset() to start a new one")
+        cfg = self.cfg
+        x = np.asarray(samples, dtype=np.float64).reshape(-1)
+        if not len(x):
+            return np.zeros((0, cfg.dim), dtype=np.float32)
+        emph = np.empty_like(x)
+        emph[0] = x[0] - cfg.preemphasis * self._prev
+        emph[1:] = x[1:] - cfg.preemphasis * x[:-1]
+        self._prev = float(x[-1])
+        self._buf = np.concatenate([self._buf, emph])
+        self._samples_in += len(x)
+        # Frames whose whole window is buffered: those ending at or before the buffer's end.
+        n_avail = self._static_done + max(0, (len(self._buf) - cfg.win) // cfg.hop + 1)
+        new = self._frames_from_buffer(n_avail)
+        return self._deltas_upto(new, max(self._emitted, self._static_done - cfg.delta_frames), None)
+
+    def flush(self) -> np.ndarray:
+        """End of stream: the remaining frames, one per started hop of audio."""
+        if self.finished:
+            return np.zeros((0, self.cfg.dim), dtype=np.float32)
+        cfg = self.cfg
+        n_total = -(-self._samples_in // cfg.hop)
+        need = (n_total - self._static_done - 1) * cfg.hop + cfg.win
+        if need > len(self._buf):
+            self._buf = np.concatenate([self._buf, np.zeros(need - len(self._buf))])
+        new = self._frames_from_buffer(n_total)
+        out = self._deltas_upto(new, n_total, n_total)
+        self.finished = True
+        return out
+
+
+def compute_features(audio: np.ndarray, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """(n,) float32 samples at ``cfg.sample_rate`` -> (ceil(n / hop), 28) float32 features."""
+    fs = FeatureStream(cfg)
+    a = fs.push(audio)
+    b = fs.flush()
+    return np.concatenate([a, b]) if len(a) else b
+
+
+def hop_centres_ms(n: int, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """Time each feature frame describes: the middle of its hop."""
+    return (np.arange(n) + 0.5) * cfg.hop_ms

@@ -1,0 +1,350 @@
+"""Audio in, mouth out: the streaming lip-sync object and the file function built on it.
+
+:class:`LipSync` is the whole pipeline as a stream: resample -> features -> LSTM -> timeline
+passes -> output frames. Push audio of any length, get back the frames that became final.
+:func:`track_file` is the same object fed a file block by block, so a file's track and a live
+stream's frames are equal by construction, and memory stays flat on files of hours.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .audio import SILENT_PEAK, AudioError, Resampler, check_sample_rate, iter_file_blocks
+from .features import LOG_ENERGY_INDEX, FeatureStream
+from .model import VisemeModel, load_model
+from .timeline import MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig
+from .visemes import CANONICAL, CLOSED, MOUTH_SETS, joint_to_set_matrix, n_output_frames
+
+SUPPORTED_FPS = (12, 24, 30, 60)
+# Mouth opening follows loudness over this range below the recent peak: 40 dB spans a
+# whisper to a shout on one mic, so normal speech moves the whole range.
+INTENSITY_RANGE_DB = 40.0
+# The recent peak decays this fast, so a loud laugh does not shrink the mouth for minutes.
+PEAK_DECAY_DB_PER_S = 3.0
+_DB_PER_LOG = 10.0 / np.log(10.0)   # log-energy (natural log of power) -> dB
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One output frame: frame index, its centre time, the mouth, and what the model thought."""
+
+    frame: int
+    t_ms: float
+    viseme: str
+    canonical: str
+    probabilities: dict[str, float]
+    intensity: float
+
+    def to_dict(self) -> dict:
+        return {"frame": self.frame, "t": round(self.t_ms / 1000.0, 6), "viseme": self.viseme,
+                "probabilities": self.probabilities, "intensity": self.intensity}
+
+
+@dataclass
+class FrameBlock:
+    """Frames as arrays (what files and the server's batcher pass around)."""
+
+    start: int                      # index of the first frame
+    viseme: np.ndarray              # (n,) index into the mouth set
+    probabilities: np.ndarray       # (n, 12) canonical probabilities
+    intensity: np.ndarray           # (n,) 0..1
+
+    def __len__(self) -> int:
+        return len(self.viseme)
+
+    @staticmethod
+    def empty(start: int = 0) -> "FrameBlock":
+        return FrameBlock(start, np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32),
+                          np.zeros(0, np.float32))
+
+    @staticmethod
+    def concat(blocks: list["FrameBlock"]) -> "FrameBlock":
+        blocks = [b for b in blocks if len(b)]
+        if not blocks:
+            return FrameBlock.empty()
+        return FrameBlock(blocks[0].start, np.concatenate([b.viseme for b in blocks]),
+                          np.concatenate([b.probabilities for b in blocks]),
+                          np.concatenate([b.intensity for b in blocks]))
+
+
+class LipSync:
+    """Streaming lip sync for one voice. Not thread-safe; the model it uses is shared."""
+
+    def __init__(self, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
+                 model: VisemeModel | str | Path | None = None, timeline: TimelineConfig = TimelineConfig()):
+        if fps not in SUPPORTED_FPS:
+            raise ValueError(f"fps {fps!r} is not supported (choose one of {', '.join(map(str, SUPPORTED_FPS))})")
+        if mouth_set not in MOUTH_SETS:
+            raise ValueError(f"unknown mouth set {mouth_set!r} (choose one of {', '.join(MOUTH_SETS)})")
+        self.sample_rate = check_sample_rate(sample_rate)
+        self.fps = fps
+        self.mouth_set = mouth_set
+        self.names = MOUTH_SETS[mouth_set]
+        self.model = model if isinstance(model, VisemeModel) else load_model(str(model) if model else None)
+        self.timeline = timeline
+        info = self.model.info
+        self.features_cfg = info.features
+        self._to_set = joint_to_set_matrix(mouth_set)
+        self._to_canon = joint_to_set_matrix("canonical")
+        self._closed_index = self.names.index(CLOSED[mouth_set])
+        self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
+        self._features = FeatureStream(info.features)
+        self._rest = RestOnSilence(timeline)
+        self._filter = NoiseFilter(timeline, self._closed_index)
+        self._hold = MinimumHold(timeline, fps)
+        self.reset()
+
+    @property
+    def lookahead_ms(self) -> float:
+        """Audio after a moment that the pipeline needs before that moment's mouth is final."""
+        hop = self.features_cfg.hop_ms
+        return self.features_cfg.lookahead_ms + (self.model.info.delay_hops +
+                                                 self.timeline.filter_lookahead_hops) * hop
+
+    def reset(self) -> None:
+        """Forget the stream: the next push starts a new one at time 0."""
+        self._resampler.reset()
+        self._features.reset()
+        self._filter.reset()
+        self._hold.reset()
+        self._state = self.model.initial_state(1)
+        self._samples_in = 0          # at the input rate
+        self._samples_model = 0       # at the model rate
+        self._steps = 0               # feature frames through the model
+        self._energy: list[np.ndarray] = []   # log-energy of hops awaiting their prediction
+        self._energy_start = 0
+        self._hop_probs: list[np.ndarray] = []  # canonical probabilities of hops not yet final
+        self._hop_energy: list[np.ndarray] = []
+        self._hops_final = 0
+        self._frames_out = 0
+        self._final_labels = np.zeros(0, np.int64)
+        self._final_probs = np.zeros((0, len(CANONICAL)), np.float32)
+        self._final_intensity = np.zeros(0, np.float32)
+        self._final_start = 0         # hop index of _final_labels[0]
+        self._peak_db = None
+        self._finished = False
+
+    # --- hop level -------------------------------------------------------------------------
+
+    def _model_step(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Feature frames -> (set labels, canonical probs, log-energy) of the hops they finish."""
+        d = self.model.info.delay_hops
+        if not len(feats):
+            return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros(0)
+        probs, self._state = self.model.run(feats[None], self._state)
+        probs = probs[0]
+        energy = np.concatenate(self._energy + [feats[:, LOG_ENERGY_INDEX].astype(np.float64)])
+        first = self._steps
+        self._steps += len(feats)
+        # Step s describes hop s - d; steps before d describe nothing.
+        skip = max(0, d - first)
+        probs = probs[skip:]
+        n = len(probs)
+        hop_energy = energy[:n]
+        self._energy = [energy[n:]]
+        set_probs = probs @ self._to_set
+        labels = set_probs.argmax(axis=1)
+        labels = self._rest(labels, hop_energy)
+        return labels, (probs @ self._to_canon).astype(np.float32), hop_energy
+
+    def _finalize_hops(self, labels, probs, energy, final: bool) -> None:
+        """Run the noise filter; append the hops it makes final."""
+        self._hop_probs.append(probs)
+        self._hop_energy.append(energy)
+        out = self._filter.push(labels)
+        if final:
+            out = np.concatenate([out, self._filter.flush()])
+        if not len(out):
+            return
+        probs_all = np.concatenate(self._hop_probs)
+        energy_all = np.concatenate(self._hop_energy)
+        n = len(out)
+        self._hop_probs, self._hop_energy = [probs_all[n:]], [energy_all[n:]]
+        self._final_labels = np.concatenate([self._final_labels, out])
+        self._final_probs = np.concatenate([self._final_probs, probs_all[:n]])
+        self._final_intensity = np.concatenate([self._final_intensity, self._intensity(energy_all[:n])])
+        self._hops_final += n
+
+    # --- frame level -----------------------------------------------------------------------
+
+    def _intensity(self, log_energy: np.ndarray) -> np.ndarray:
+        db = log_energy * _DB_PER_LOG
+        decay = PEAK_DECAY_DB_PER_S * self.features_cfg.hop_ms / 1000.0
+        out = np.empty(len(db), np.float32)
+        peak = self._peak_db
+        for i, v in enumerate(db.tolist()):
+            peak = v if peak is None else max(v, peak - decay)
+            out[i] = v - peak
+        self._peak_db = peak
+        return np.clip(1.0 + out / INTENSITY_RANGE_DB, 0.0, 1.0).astype(np.float32)
+
+    def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
+        """Output frames whose hop is final (all remaining ones, up to the total, at the end)."""
+        hop_ms = self.features_cfg.hop_ms
+        # Frame k shows the hop its centre falls in.
+        k_end = self._frames_out
+        limit = n_frames_total if n_frames_total is not None else 10 ** 12
+        while k_end < limit:
+            h = int(((k_end + 0.5) * 1000.0 / self.fps) // hop_ms)
+            if h >= self._hops_final:
+                if n_frames_total is None:
+                    break
+                h = self._hops_final - 1   # a resampling rounding at the very end
+            k_end += 1
+        k = np.arange(self._frames_out, k_end)
+        if not len(k):
+            return FrameBlock.empty(self._frames_out)
+        hops = np.minimum(((k + 0.5) * 1000.0 / self.fps // hop_ms).astype(np.int64), self._hops_final - 1)
+        rel = hops - self._final_start
+        labels = self._final_labels[rel]
+        probs = self._final_probs[rel]
+        intensity = self._final_intensity[rel]
+        labels = self._hold.push(labels, labels == self._closed_index)
+        self._frames_out = k_end
+        # Keep only hops later frames can still use.
+        next_hop = int(((k_end + 0.5) * 1000.0 / self.fps) // hop_ms)
+        drop = max(0, min(next_hop, self._hops_final) - self._final_start)
+        self._final_labels = self._final_labels[drop:]
+        self._final_probs = self._final_probs[drop:]
+        self._final_intensity = self._final_intensity[drop:]
+        self._final_start += drop
+        return FrameBlock(int(k[0]), labels, probs, intensity)
+
+    # --- public ------------------------------------------------------------------------------
+
+    def push_block(self, samples: np.ndarray) -> FrameBlock:
+        if self._finished:
+            raise RuntimeError("stream was flushed; call reset() to start a new one")
+        x = np.asarray(samples, dtype=np.float32).reshape(-1)
+        self._samples_in += len(x)
+        y = self._resampler.push(x)
+        self._samples_model += len(y)
+        feats = self._features.push(y)
+        self._finalize_hops(*self._model_step(feats), final=False)
+        return self._emit_frames(None)
+
+    def flush_block(self) -> FrameBlock:
+        if self._finished:
+            return FrameBlock.empty(self._frames_out)
+        tail = self._resampler.push(np.zeros(0, np.float32), last=True)
+        self._samples_model += len(tail)
+        n_hops = -(-self._samples_model // self.features_cfg.hop)
+        # The model describes hops d steps late; the stream goes on in silence for d hops so
+        # the last real hops get their prediction.
+        pad = np.zeros(self.model.info.delay_hops * self.features_cfg.hop, np.float32)
+        feats = np.concatenate([self._features.push(np.concatenate([tail, pad])), self._features.flush()])
+        labels, probs, energy = self._model_step(feats)
+        keep = max(0, n_hops - self._hops_final - sum(len(p) for p in self._hop_probs))
+        self._finalize_hops(labels[:keep], probs[:keep], energy[:keep], final=True)
+        self._finished = True
+        duration_ms = self._samples_in * 1000.0 / self.sample_rate
+        if self._hops_final == 0:
+            return FrameBlock.empty(self._frames_out)
+        return self._emit_frames(n_output_frames(duration_ms, self.fps))
+
+    def frames(self, block: FrameBlock) -> list[Frame]:
+        out = []
+        for i in range(len(block)):
+            k = block.start + i
+            p = block.probabilities[i]
+            out.append(Frame(frame=k, t_ms=(k + 0.5) * 1000.0 / self.fps, viseme=self.names[block.viseme[i]],
+                             canonical=CANONICAL[int(p.argmax())] if self.mouth_set != "canonical"
+                             else self.names[block.viseme[i]],
+                             probabilities={n: round(float(v), 4) for n, v in zip(CANONICAL, p)},
+                             intensity=round(float(block.intensity[i]), 3)))
+        return out
+
+    def push(self, samples: np.ndarray) -> list[Frame]:
+        """(n,) float32 mono samples at ``sample_rate``, any n -> frames that became final."""
+        return self.frames(self.push_block(samples))
+
+    def flush(self) -> list[Frame]:
+        """End of stream -> the remaining frames, up to the end of the audio."""
+        return self.frames(self.flush_block())
+
+    @property
+    def duration_ms(self) -> float:
+        return self._samples_in * 1000.0 / self.sample_rate
+
+
+@dataclass
+class Track:
+    """A whole recording's frames, as arrays (an hour at 24 fps is a few MB)."""
+
+    fps: int
+    mouth_set: str
+    duration_ms: float
+    viseme: np.ndarray
+    probabilities: np.ndarray
+    intensity: np.ndarray
+    lookahead_ms: float
+    model_name: str
+    sound_file: str = ""
+    names: tuple[str, ...] = field(default=())
+
+    def __post_init__(self):
+        if not self.names:
+            self.names = MOUTH_SETS[self.mouth_set]
+
+    @property
+    def frames(self) -> list[Frame]:
+        out = []
+        for k in range(len(self.viseme)):
+            p = self.probabilities[k]
+            name = self.names[self.viseme[k]]
+            out.append(Frame(k, (k + 0.5) * 1000.0 / self.fps, name,
+                             name if self.mouth_set == "canonical" else CANONICAL[int(p.argmax())],
+                             {n: round(float(v), 4) for n, v in zip(CANONICAL, p)},
+                             round(float(self.intensity[k]), 3)))
+        return out
+
+    def cues(self) -> list[tuple[float, float, str]]:
+        """Runs of equal shape as (start_s, end_s, name), contiguous from 0 to the end."""
+        out = []
+        n = len(self.viseme)
+        if not n:
+            return [(0.0, round(self.duration_ms / 1000.0, 3), self.names[0])] if self.duration_ms > 0 else []
+        change = np.flatnonzero(np.diff(self.viseme)) + 1
+        starts = np.concatenate([[0], change])
+        ends = np.concatenate([change, [n]])
+        end_s = self.duration_ms / 1000.0
+        for a, b in zip(starts, ends):
+            s = a / self.fps
+            e = end_s if b == n else b / self.fps
+            out.append((round(float(s), 3), round(float(max(e, s)), 3), self.names[self.viseme[a]]))
+        return out
+
+
+def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
+                  model=None, timeline: TimelineConfig = TimelineConfig(), name: str = "") -> Track:
+    """Track of in-memory audio (mono float32)."""
+    ls = LipSync(sample_rate, fps, mouth_set, model, timeline)
+    blocks = [ls.push_block(samples), ls.flush_block()]
+    return _track(ls, FrameBlock.concat(blocks), name)
+
+
+def _track(ls: LipSync, block: FrameBlock, name: str) -> Track:
+    return Track(ls.fps, ls.mouth_set, ls.duration_ms, block.viseme, block.probabilities, block.intensity,
+                 ls.lookahead_ms, ls.model.info.name, name)
+
+
+def track_file(path: str | Path, fps: int = 24, mouth_set: str = "canonical", model=None,
+               timeline: TimelineConfig = TimelineConfig(), check_silent: bool = True) -> Track:
+    """Track of an audio file, decoded and processed block by block."""
+    rate, blocks = iter_file_blocks(path)
+    ls = LipSync(rate, fps, mouth_set, model, timeline)
+    out, peak = [], 0.0
+    for b in blocks:
+        if len(b):
+            peak = max(peak, float(np.max(np.abs(b))))
+        out.append(ls.push_block(b))
+    if ls.duration_ms == 0:
+        raise AudioError(f"{path}: contains no audio samples")
+    if check_silent and peak < SILENT_PEAK:
+        raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak, 1e-12)):.0f} dBFS); "
+                         "there is no voice to follow")
+    out.append(ls.flush_block())
+    return _track(ls, FrameBlock.concat(out), str(path))

@@ -1,0 +1,85 @@
+"""The viseme model at inference: an ONNX LSTM run with onnxruntime, its settings in metadata.
+
+The ONNX graph takes feature frames and the recurrent state and returns joint-class
+probabilities and the next state, so a caller can run a whole file, or 20 ms of a live stream,
+through the same function. Everything inference must agree on with training (feature
+settings, classes, how many hops in the past the output describes) is read from the model's
+metadata, never from constants here. No torch: serving and exporting run on onnxruntime only.
+"""
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from .features import FeatureConfig
+
+SHIPPED_MODEL = "live2d_sync_v1.onnx"
+META_PREFIX = "live2d_sync."
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    name: str
+    features: FeatureConfig
+    classes: tuple[str, ...]        # joint class names, in output order
+    delay_hops: int                 # the output at step t describes hop t - delay_hops
+    hidden_size: int
+    num_layers: int
+    training: dict                  # how the model was made (corpus, epochs, time), for reports
+
+
+def shipped_model_path() -> Path:
+    return Path(str(resources.files("live2d_sync") / "models" / SHIPPED_MODEL))
+
+
+class VisemeModel:
+    """An ONNX viseme model; thread-safe to share, since the state lives with the caller."""
+
+    def __init__(self, path: str | Path | None = None, threads: int = 1):
+        import onnxruntime as ort
+
+        self.path = Path(path) if path else shipped_model_path()
+        if not self.path.exists():
+            raise FileNotFoundError(f"model file {self.path} does not exist")
+        opts = ort.SessionOptions()
+        # One thread per session: the per-step work is small, and the server runs many streams.
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        self._session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        meta = self._session.get_modelmeta().custom_metadata_map
+        try:
+            self.info = ModelInfo(
+                name=meta[META_PREFIX + "name"],
+                features=FeatureConfig.from_json(meta[META_PREFIX + "features"]),
+                classes=tuple(json.loads(meta[META_PREFIX + "classes"])),
+                delay_hops=int(meta[META_PREFIX + "delay_hops"]),
+                hidden_size=int(meta[META_PREFIX + "hidden_size"]),
+                num_layers=int(meta[META_PREFIX + "num_layers"]),
+                training=json.loads(meta.get(META_PREFIX + "training", "{}")),
+            )
+        except KeyError as e:
+            raise ValueError(f"{self.path} is not a live2d-sync model (metadata {e} missing)") from None
+        self._lock = threading.Lock()
+
+    def initial_state(self, batch: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        shape = (self.info.num_layers, batch, self.info.hidden_size)
+        return np.zeros(shape, np.float32), np.zeros(shape, np.float32)
+
+    def run(self, features: np.ndarray, state: tuple[np.ndarray, np.ndarray]
+            ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """(B, T, 28) features and state -> (B, T, n_classes) probabilities and the new state."""
+        probs, h, c = self._session.run(None, {"features": np.ascontiguousarray(features, np.float32),
+                                               "h0": state[0], "c0": state[1]})
+        return probs, (h, c)
+
+
+@lru_cache(maxsize=8)
+def load_model(path: str | None = None) -> VisemeModel:
+    """The process-wide instance of a model (the shipped one by default)."""
+    return VisemeModel(path)

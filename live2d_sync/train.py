@@ -1,0 +1,300 @@
+"""Training: a causal LSTM from corpus folders, exported to ONNX with its settings as metadata.
+
+Needs torch (the ``train`` extra); nothing at inference imports this module.
+
+A training example is one to three corpus utterances joined by pauses, sped up or slowed
+down, run through a random microphone-and-room chain (:mod:`augment`), then featurised by the
+same :class:`~live2d_sync.features.FeatureStream` inference uses. Labels are the joint classes
+of :mod:`visemes` at each hop's centre. The output at step ``t`` is trained to describe hop
+``t - delay_hops``: the model gets that many hops of lookahead on top of the features' own.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import augment as aug
+from .corpus import load_utterance, read_manifest
+from .features import FeatureConfig, compute_features, hop_centres_ms
+from .model import META_PREFIX
+from .visemes import JOINT, JOINT_NAMES, N_JOINT, joint_segments, sample_segments
+
+CLOSED_CLASS = JOINT.index(("M", "A"))
+
+
+@dataclass
+class TrainConfig:
+    hidden_size: int = 200
+    num_layers: int = 1
+    delay_hops: int = 2
+    epochs: int = 12
+    steps_per_epoch: int = 300
+    batch_size: int = 24
+    seq_hops: int = 600              # 6 s training sequences
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    # Closures (M, B, P) are short and quiet yet what a viewer misses first; weight them up.
+    closed_weight: float = 3.0
+    # Rare classes get more weight, by (frequency ratio) ** -power; 0 = plain cross-entropy.
+    class_weight_power: float = 0.5
+    augment_prob: float = 0.85
+    speed_range: tuple[float, float] = (0.88, 1.14)
+    val_sentences: float = 0.04      # share of sentences held out (all their voices)
+    seed: int = 0
+    threads: int = 2
+    workers: int = 1
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+
+
+def _labels(phones, n_hops: int, cfg: FeatureConfig, time_scale: float = 1.0) -> np.ndarray:
+    segs = [(s / time_scale, e / time_scale, j) for s, e, j in joint_segments(phones)]
+    return sample_segments(segs, hop_centres_ms(n_hops, cfg) / 1000.0)
+
+
+def split_ids(rows: list[dict], val_share: float, seed: int) -> tuple[list[str], list[str]]:
+    """Hold out whole sentences, so validation never hears a sentence any voice trained on."""
+    sentences = sorted({r.get("sentence") or r["id"] for r in rows})
+    rng = random.Random(seed)
+    rng.shuffle(sentences)
+    held = set(sentences[: max(1, int(len(sentences) * val_share))]) if val_share > 0 else set()
+    train = [r["id"] for r in rows if (r.get("sentence") or r["id"]) not in held]
+    val = [r["id"] for r in rows if (r.get("sentence") or r["id"]) in held]
+    return train, val
+
+
+class _Examples:
+    """Makes augmented (features, labels) training sequences; used from DataLoader workers."""
+
+    def __init__(self, corpora: list[tuple[Path, str]], cfg: TrainConfig):
+        self.corpora = corpora
+        self.cfg = cfg
+
+    def make(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        cfg, fc = self.cfg, self.cfg.features
+        target = cfg.seq_hops * fc.hop
+        pieces, segs, t = [], [], 0.0
+        while t * aug.SR < target * 1.1 and len(pieces) < 4:
+            d, uid = self.corpora[rng.integers(len(self.corpora))]
+            audio, phones = load_utterance(d, uid)
+            if pieces:  # a pause between sentences, as in real speech
+                gap = np.zeros(int(rng.uniform(0.05, 0.8) * aug.SR), np.float32)
+                pieces.append(gap)
+                t += len(gap) / aug.SR
+            segs += [(s + t, e + t, p) for s, e, p in phones]
+            pieces.append(audio)
+            t += len(audio) / aug.SR
+        audio = np.concatenate(pieces)
+        factor = 1.0
+        if rng.random() < 0.6:
+            factor = float(rng.uniform(*cfg.speed_range))
+            audio = aug.speed(audio, factor)
+        if rng.random() < cfg.augment_prob:
+            audio = aug.augment(audio, rng)
+        else:
+            audio = aug.gain_db(audio, rng.uniform(-20, 3))
+        feats = compute_features(audio, fc)
+        labels = _labels(segs, len(feats), fc, factor)
+        if len(feats) > cfg.seq_hops:
+            start = int(rng.integers(len(feats) - cfg.seq_hops + 1))
+            feats, labels = feats[start:start + cfg.seq_hops], labels[start:start + cfg.seq_hops]
+        elif len(feats) < cfg.seq_hops:
+            pad = cfg.seq_hops - len(feats)
+            feats = np.concatenate([feats, np.repeat(feats[-1:], pad, 0)])
+            labels = np.concatenate([labels, np.full(pad, -1)])  # -1: ignored by the loss
+        return feats, labels
+
+
+def _torch_model(cfg: TrainConfig, mean: np.ndarray, std: np.ndarray):
+    import torch
+    from torch import nn
+
+    class VisemeLSTM(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32))
+            self.register_buffer("std", torch.tensor(std, dtype=torch.float32))
+            self.lstm = nn.LSTM(cfg.features.dim, cfg.hidden_size, cfg.num_layers, batch_first=True)
+            self.out = nn.Linear(cfg.hidden_size, N_JOINT)
+
+        def forward(self, x, h0, c0):
+            y, (h, c) = self.lstm((x - self.mean) / self.std, (h0, c0))
+            return self.out(y), h, c
+
+    return VisemeLSTM()
+
+
+class _StreamOfExamples(torch.utils.data.IterableDataset):
+    def __init__(self, ex: _Examples, seed: int):
+        super().__init__()
+        self.ex, self.seed = ex, seed
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        rng = np.random.default_rng([self.seed, info.id if info else 0, os.getpid()])
+        while True:
+            x, y = self.ex.make(rng)
+            yield torch.from_numpy(x), torch.from_numpy(y.astype(np.int64))
+
+
+def _class_weights(label_counts: np.ndarray, cfg: TrainConfig) -> np.ndarray:
+    freq = label_counts / max(1, label_counts.sum())
+    present = freq > 0
+    w = np.ones(N_JOINT)
+    w[present] = (freq[present] / freq[present].mean()) ** -cfg.class_weight_power
+    w = np.clip(w, 0.25, 4.0)
+    w[CLOSED_CLASS] *= cfg.closed_weight
+    return w / (w * freq).sum() * (freq.sum() if freq.sum() else 1)
+
+
+def _clean_set(corpora, ids, cfg: FeatureConfig, limit: int, seed: int):
+    rng = random.Random(seed)
+    picked = rng.sample(ids, min(limit, len(ids)))
+    out = []
+    for d, uid in picked:
+        audio, phones = load_utterance(d, uid)
+        f = compute_features(audio, cfg)
+        out.append((f, _labels(phones, len(f), cfg)))
+    return out
+
+
+def evaluate_hops(model, data, delay: int) -> dict:
+    """Per-hop accuracy of a torch model on clean (features, labels) pairs."""
+    import torch
+
+    from .visemes import joint_to_set_matrix
+
+    canon = joint_to_set_matrix("canonical").argmax(1)
+    rhub = joint_to_set_matrix("rhubarb").argmax(1)
+    n = ok = okc = okr = closed = closed_hit = 0
+    model.eval()
+    with torch.no_grad():
+        for f, y in data:
+            x = torch.from_numpy(np.concatenate([f, np.repeat(f[-1:], delay, 0)]))[None]
+            h = torch.zeros(model.lstm.num_layers, 1, model.lstm.hidden_size)
+            logits, _, _ = model(x, h, h.clone())
+            pred = logits[0, delay:].argmax(-1).numpy()
+            n += len(y)
+            ok += int((pred == y).sum())
+            okc += int((canon[pred] == canon[y]).sum())
+            okr += int((rhub[pred] == rhub[y]).sum())
+            closed += int((y == CLOSED_CLASS).sum())
+            closed_hit += int(((y == CLOSED_CLASS) & (pred == CLOSED_CLASS)).sum())
+    model.train()
+    return dict(joint=ok / n, canonical=okc / n, rhubarb=okr / n, closed_recall=closed_hit / max(1, closed))
+
+
+def export_onnx(model, cfg: TrainConfig, path: str | Path, name: str, training: dict) -> None:
+    """Write the ONNX model: softmax probabilities out, LSTM state as explicit inputs/outputs."""
+    import onnx
+    import torch
+
+    class Exported(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, features, h0, c0):
+            logits, h, c = self.m(features, h0, c0)
+            return torch.softmax(logits, -1), h, c
+
+    model.eval()
+    ex = Exported(model)
+    x = torch.zeros(1, 5, cfg.features.dim)
+    h = torch.zeros(cfg.num_layers, 1, cfg.hidden_size)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.onnx")
+    torch.onnx.export(ex, (x, h, h.clone()), str(tmp), input_names=["features", "h0", "c0"],
+                      output_names=["probabilities", "h", "c"], opset_version=17, dynamo=False,
+                      dynamic_axes={"features": {0: "batch", 1: "time"}, "h0": {1: "batch"},
+                                    "c0": {1: "batch"}, "probabilities": {0: "batch", 1: "time"},
+                                    "h": {1: "batch"}, "c": {1: "batch"}})
+    m = onnx.load(str(tmp))
+    meta = {"name": name, "features": cfg.features.to_json(), "classes": json.dumps(list(JOINT_NAMES)),
+            "delay_hops": str(cfg.delay_hops), "hidden_size": str(cfg.hidden_size),
+            "num_layers": str(cfg.num_layers), "train_config": json.dumps(asdict(cfg), default=str),
+            "training": json.dumps(training)}
+    for k, v in meta.items():
+        p = m.metadata_props.add()
+        p.key, p.value = META_PREFIX + k, v
+    onnx.save(m, str(path))
+    tmp.unlink()
+    model.train()
+
+
+def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = TrainConfig(),
+          name: str | None = None, log=print, checkpoint: str | Path | None = None) -> dict:
+    """Train on the corpus folders and write the ONNX model to ``out``; returns a report."""
+    import torch
+
+    t0 = time.time()
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    corpora, val_ids, hours = [], [], 0.0
+    for d in corpus_dirs:
+        rows = read_manifest(d)
+        tr, va = split_ids(rows, cfg.val_sentences, cfg.seed)
+        corpora += [(Path(d), u) for u in tr]
+        val_ids += [(Path(d), u) for u in va]
+        hours += sum(float(r["duration_s"]) for r in rows) / 3600
+    if not corpora:
+        raise ValueError("the corpus folders hold no training utterances")
+    log(f"{len(corpora)} training and {len(val_ids)} validation utterances, {hours:.1f} h of audio")
+
+    # Normalisation statistics and class frequencies from a clean sample of the training set.
+    sample = _clean_set(corpora, corpora, cfg.features, 300, cfg.seed)
+    allf = np.concatenate([f for f, _ in sample])
+    mean, std = allf.mean(0), allf.std(0) + 1e-3
+    counts = np.bincount(np.concatenate([y for _, y in sample]), minlength=N_JOINT).astype(float)
+    weights = _class_weights(counts, cfg)
+    val = _clean_set(val_ids or corpora, val_ids or corpora, cfg.features, 200, cfg.seed + 1)
+
+    model = _torch_model(cfg, mean, std)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total_steps = cfg.epochs * cfg.steps_per_epoch
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / total_steps))))
+    loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32), ignore_index=-1)
+    loader = torch.utils.data.DataLoader(_StreamOfExamples(_Examples(corpora, cfg), cfg.seed),
+                                         batch_size=cfg.batch_size, num_workers=cfg.workers,
+                                         persistent_workers=cfg.workers > 0)
+    it = iter(loader)
+    d = cfg.delay_hops
+    h0 = torch.zeros(cfg.num_layers, cfg.batch_size, cfg.hidden_size)
+    history = []
+    best = None
+    for epoch in range(cfg.epochs):
+        te, losses = time.time(), []
+        for _ in range(cfg.steps_per_epoch):
+            x, y = next(it)
+            logits, _, _ = model(x, h0, h0)
+            # Output t describes hop t - d: drop the first d outputs and the last d labels.
+            loss = loss_fn(logits[:, d:].reshape(-1, N_JOINT), y[:, : y.shape[1] - d].reshape(-1))
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            losses.append(float(loss))
+        scores = evaluate_hops(model, val, d)
+        history.append(dict(epoch=epoch + 1, loss=float(np.mean(losses)), **scores,
+                            seconds=round(time.time() - te, 1)))
+        log(json.dumps(history[-1]))
+        if checkpoint:
+            torch.save({"state": model.state_dict(), "cfg": asdict(cfg), "epoch": epoch + 1}, checkpoint)
+        best = scores
+    elapsed = time.time() - t0
+    report = dict(corpus=[str(c) for c in corpus_dirs], hours=round(hours, 2), utterances=len(corpora),
+                  epochs=cfg.epochs, steps=total_steps, wall_s=round(elapsed), final=best, history=history,
+                  created=time.strftime("%Y-%m-%d"))
+    export_onnx(model, cfg, out, name or Path(out).stem, report)
+    log(f"wrote {out} in {elapsed / 60:.1f} min")
+    return report

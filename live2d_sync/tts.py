@@ -1,0 +1,146 @@
+"""Speech synthesis engines that report exact phone timings: the source of training labels.
+
+Each engine renders a sentence to a WAV file and returns the phones it spoke with their times,
+``[(start_s, end_s, phone)]`` covering the file from 0 to its end. Phones come back in the
+engines' own lower-case radio/ARPAbet spelling (``pau``, ``ax``, ``ah``, ...), which
+:mod:`live2d_sync.visemes` understands. Flite and festival are driven through their command
+lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`).
+"""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import soundfile as sf
+
+Phones = list[tuple[float, float, str]]
+
+FLITE_VOICES = ("kal", "kal16", "awb", "rms", "slt")
+FESTIVAL_VOICES = {
+    "kal": "voice_kal_diphone",          # festvox-kallpc16k
+    "ked": "voice_ked_diphone",          # festvox-kdlpc16k
+    "slt-hts": "voice_cmu_us_slt_arctic_hts",  # festvox-us-slt-hts
+}
+
+
+class SynthesisError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class Voice:
+    """One way of speaking: an engine, a voice of it, and a rate and pitch setting.
+
+    ``rate_pct`` is speaking rate relative to the voice's own (100 = as shipped; 125 = faster);
+    ``pitch_pct`` scales the mean pitch. Engines without a control for one ignore it.
+    """
+
+    engine: str
+    name: str
+    rate_pct: int = 100
+    pitch_pct: int = 100
+
+    @property
+    def id(self) -> str:
+        return f"{self.engine}-{self.name}-r{self.rate_pct}-p{self.pitch_pct}".replace("+", "_")
+
+
+def _ends_to_phones(ends: list[tuple[float, str]], duration_s: float) -> Phones:
+    """Engine end-time lists -> contiguous segments from 0 to the end of the audio."""
+    out: Phones = []
+    start = 0.0
+    for end, phone in ends:
+        end = min(end, duration_s)
+        if end > start:
+            out.append((start, end, phone))
+            start = end
+    if duration_s > start:
+        out.append((start, duration_s, "pau"))
+    return out
+
+
+def flite(text: str, out_wav: Path, voice: Voice) -> Phones:
+    # flite's duration_stretch is a time scale: >1 is slower, so it is the inverse of the rate.
+    stretch = 100.0 / voice.rate_pct
+    cmd = ["flite", "-voice", voice.name, "-psdur", "--setf", f"duration_stretch={stretch:.3f}"]
+    if voice.pitch_pct != 100:
+        base_f0 = 100 if voice.name in ("kal", "kal16", "awb", "rms") else 160
+        cmd += ["--setf", f"int_f0_target_mean={base_f0 * voice.pitch_pct / 100:.0f}"]
+    cmd += ["-t", text, "-o", str(out_wav)]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True)
+    except (OSError, subprocess.SubprocessError) as e:
+        raise SynthesisError(f"flite failed for voice {voice.name}: {e}") from e
+    ends = []
+    for tok in res.stdout.split():
+        phone, _, t = tok.rpartition(":")
+        if phone:
+            ends.append((float(t), phone))
+    return _ends_to_phones(ends, sf.info(str(out_wav)).duration)
+
+
+def _scheme_string(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones]:
+    """Render many sentences in one festival process (its start-up dominates a single one)."""
+    if voice.name not in FESTIVAL_VOICES:
+        raise SynthesisError(f"unknown festival voice {voice.name!r} (have {sorted(FESTIVAL_VOICES)})")
+    with tempfile.TemporaryDirectory() as tmp:
+        lines = [f"({FESTIVAL_VOICES[voice.name]})",
+                 f"(Parameter.set 'Duration_Stretch {100.0 / voice.rate_pct:.3f})"]
+        segs = []
+        for i, (text, wav) in enumerate(items):
+            seg = Path(tmp) / f"{i}.segs"
+            segs.append(seg)
+            lines += [f"(set! utt (Utterance Text {_scheme_string(text)}))", "(utt.synth utt)",
+                      f"(utt.save.wave utt {_scheme_string(str(wav))} 'riff)",
+                      f"(utt.save.segs utt {_scheme_string(str(seg))})"]
+        script = Path(tmp) / "run.scm"
+        script.write_text("\n".join(lines) + "\n")
+        try:
+            subprocess.run(["festival", "-b", str(script)], capture_output=True, timeout=3600, check=True)
+        except (OSError, subprocess.SubprocessError) as e:
+            raise SynthesisError(f"festival failed for voice {voice.name}: {e}") from e
+        out = []
+        for (_, wav), seg in zip(items, segs):
+            if not seg.exists() or not wav.exists():
+                raise SynthesisError(f"festival wrote no output for {wav.name}")
+            ends = []
+            for line in seg.read_text().splitlines():
+                parts = line.split()
+                if len(parts) == 3 and not line.startswith("#"):
+                    ends.append((float(parts[0]), parts[2]))
+            out.append(_ends_to_phones(ends, sf.info(str(wav)).duration))
+        return out
+
+
+def available_engines() -> dict[str, bool]:
+    espeak_ok = False
+    try:
+        from . import tts_espeak  # noqa: F401  (ctypes load of libespeak-ng)
+        espeak_ok = bool(tts_espeak.list_voices())
+    except Exception:
+        espeak_ok = False
+    return {"flite": shutil.which("flite") is not None,
+            "festival": shutil.which("festival") is not None,
+            "espeak": espeak_ok}
+
+
+def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones]:
+    """Render ``[(text, out_wav)]`` with one voice; returns each file's phones."""
+    if voice.engine == "flite":
+        return [flite(text, wav, voice) for text, wav in items]
+    if voice.engine == "festival":
+        return festival_batch(items, voice)
+    if voice.engine == "espeak":
+        from . import tts_espeak
+        rate_wpm = round(175 * voice.rate_pct / 100)
+        pitch = max(0, min(99, round(50 * voice.pitch_pct / 100)))
+        return [tts_espeak.synthesize(text, wav, voice=voice.name, rate_wpm=rate_wpm, pitch=pitch)
+                for text, wav in items]
+    raise SynthesisError(f"unknown engine {voice.engine!r}")

@@ -1,0 +1,714 @@
+"""The aiohttp service: pages, websocket endpoints, export, security checks.
+
+Thin asyncio drivers around ``server.protocol`` (rules, rooms) and ``server.engine`` (the one
+place that calls the engine). See ``docs/protocol.md`` for the wire protocol.
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import logging
+import os
+import re
+import time
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+from aiohttp import WSMsgType, web
+
+from . import __version__
+from .engine import EngineWorker, new_stream
+from .protocol import (
+    CLOSE_GOING_AWAY, CLOSE_NORMAL, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, EventQueue, Hello, Hub, Limits,
+    PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
+    split_samples, validate_character, validate_room, viseme_message,
+)
+from .stage import CharacterArt, Stage, Viewer
+
+log = logging.getLogger("live2d_sync.server")
+STATIC = Path(__file__).with_name("static")
+LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "[::1]"}
+EXPORT_TYPES = {"json": "application/json", "frames": "application/json", "tsv": "text/tab-separated-values",
+                "xml": "application/xml", "dat": "text/plain"}
+
+
+def is_loopback(host: str) -> bool:
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 8765
+    token: str | None = None
+    # Extra page origins allowed to open websockets (an overlay tool on another port, say).
+    allow_origins: tuple[str, ...] = ()
+    default_character: str | None = None  # None: the compositing package's DEFAULT_CHARACTER
+    limits: Limits = field(default_factory=Limits)
+    # Load the model (and the default character) before accepting, so the first stream does
+    # not pay for it.
+    preload: bool = True
+
+    def check(self) -> None:
+        """Refuse an unsafe configuration before binding anything."""
+        if not is_loopback(self.host) and not self.token:
+            raise ValueError(f"refusing to listen on {self.host}: a non-loopback address needs --token "
+                             "(or LIVE2D_SYNC_TOKEN), since anyone who can reach it could stream and watch")
+
+
+class Server:
+    """Per-app state: rooms, the engine worker, characters, open connections."""
+
+    def __init__(self, config: ServerConfig):
+        self.config = config
+        self.limits = config.limits
+        self.hub = Hub(config.limits)
+        self.worker = EngineWorker()
+        self.render_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-render")
+        self.export_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-export")
+        self.export_lock = asyncio.Lock()
+        self.arts: dict[str, CharacterArt] = {}
+        self._art_locks: dict[str, asyncio.Lock] = {}
+        self.stages: dict[tuple[str, str], Stage] = {}
+        self.sockets: weakref.WeakSet = weakref.WeakSet()
+        self.connections = 0
+        self.lookahead_ms: float | None = None
+        self.started_s = time.monotonic()
+        self.counters = {"streams": 0, "frames": 0, "errors": 0}
+
+    # --- characters ------------------------------------------------------------------------
+    def default_character(self) -> str:
+        if self.config.default_character:
+            return self.config.default_character
+        from live2d_sync.character import DEFAULT_CHARACTER
+        return DEFAULT_CHARACTER
+
+    async def art(self, name: str) -> CharacterArt:
+        name = validate_character(name)
+        art = self.arts.get(name)
+        if art is not None:
+            return art
+        lock = self._art_locks.setdefault(name, asyncio.Lock())
+        async with lock:
+            art = self.arts.get(name)
+            if art is None:
+                loop = asyncio.get_running_loop()
+                compositor = await loop.run_in_executor(self.render_executor, _load_compositor, name)
+                art = self.arts[name] = CharacterArt(name, compositor, self.render_executor)
+        return art
+
+    def list_characters(self) -> list[str]:
+        try:
+            from live2d_sync.character import list_characters
+            return sorted(list_characters())
+        except Exception:  # the server still streams visemes without the art package
+            return []
+
+
+def _load_compositor(name: str):
+    from live2d_sync.character import CharacterError, load_character
+    from live2d_sync.render import Compositor
+    try:
+        character = load_character(name)
+    except CharacterError as e:
+        raise ProtocolError("unknown_character", f"character {name!r} is not available: {e}") from None
+    except (FileNotFoundError, KeyError) as e:
+        raise ProtocolError("unknown_character", f"character {name!r} is not available: {e}") from None
+    return Compositor(character)
+
+
+SERVER = web.AppKey("server", Server)
+
+
+# --- security ------------------------------------------------------------------------------
+
+def _request_token(request: web.Request) -> str | None:
+    auth = request.headers.get("Authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip()
+    return request.query.get("token")
+
+
+def _json_error(err: ProtocolError, status: int | None = None) -> web.Response:
+    return web.json_response(err.to_message(), status=status or err.http_status)
+
+
+@web.middleware
+async def security_middleware(request: web.Request, handler):
+    srv = request.app[SERVER]
+    cfg = srv.config
+    if cfg.token:
+        given = _request_token(request) or ""
+        if not hmac.compare_digest(given.encode(), cfg.token.encode()):
+            return _json_error(ProtocolError("unauthorized", "missing or wrong token: pass ?token= or "
+                                             "'Authorization: Bearer <token>'"), 401)
+    host = request.host or ""
+    hostname = urlsplit("//" + host).hostname or ""
+    if not cfg.token and not is_loopback(hostname):
+        # Without a token, only loopback names: a DNS-rebinding page reaching 127.0.0.1 under
+        # its own name is refused here.
+        return _json_error(ProtocolError("bad_host", f"Host {host!r} is not a loopback name"), 403)
+    origin = request.headers.get("Origin")
+    if origin is not None and origin not in cfg.allow_origins:
+        parts = urlsplit(origin)
+        if parts.scheme not in ("http", "https") or parts.netloc.lower() != host.lower():
+            return _json_error(ProtocolError("bad_origin", f"Origin {origin!r} is not allowed: pages must be "
+                                             "served by this server, or be listed with --allow-origin"), 403)
+    return await handler(request)
+
+
+# --- websockets ------------------------------------------------------------------------------
+
+async def _prepare(request: web.Request) -> web.WebSocketResponse:
+    srv = request.app[SERVER]
+    ws = web.WebSocketResponse(max_msg_size=srv.limits.hard_message_bytes, heartbeat=20.0, compress=False)
+    if not ws.can_prepare(request).ok:
+        raise web.HTTPBadRequest(text=dumps(ProtocolError("bad_message", "this endpoint is a websocket").to_message()),
+                                 content_type="application/json")
+    await ws.prepare(request)
+    srv.sockets.add(ws)
+    return ws
+
+
+async def _fail(ws: web.WebSocketResponse, err: ProtocolError) -> None:
+    if ws.closed:
+        return
+    try:
+        await ws.send_str(dumps(err.to_message()))
+        await ws.close(code=err.close_code, message=err.code.encode())
+    except (ConnectionError, RuntimeError):
+        pass
+
+
+class _Connection:
+    """Counts a websocket against the connection limit for as long as it is open."""
+
+    def __init__(self, srv: Server):
+        self.srv = srv
+
+    def __enter__(self):
+        self.srv.connections += 1
+        if self.srv.connections > self.srv.limits.max_connections:
+            raise ProtocolError("too_many_connections",
+                                f"the server has its limit of {self.srv.limits.max_connections} connections open")
+        return self
+
+    def __exit__(self, *exc):
+        self.srv.connections -= 1
+        return False
+
+
+async def handle_stream(request: web.Request) -> web.WebSocketResponse:
+    srv = request.app[SERVER]
+    ws = await _prepare(request)
+    publisher = _Publisher(srv, ws)
+    try:
+        with _Connection(srv):
+            room = srv.hub.join_publisher(request.query.get("room"), publisher)
+            publisher.room = room
+            try:
+                await publisher.run()
+            finally:
+                publisher.leave()
+    except ProtocolError as e:
+        srv.counters["errors"] += 1
+        await _fail(ws, e)
+    except (ConnectionError, asyncio.CancelledError):
+        pass
+    except Exception as e:
+        log.exception("stream failed")
+        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
+    return ws
+
+
+class _Publisher:
+    def __init__(self, srv: Server, ws: web.WebSocketResponse):
+        self.srv = srv
+        self.ws = ws
+        self.room = None
+        self.stream = None
+        self.hello: Hello | None = None
+        self.decoder: PcmDecoder | None = None
+        self.governor: RateGovernor | None = None
+        self.frames = 0
+
+    async def _emit(self, msg: dict[str, Any]) -> None:
+        text = dumps(msg)
+        self.room.broadcast(text, msg)
+        await self.ws.send_str(text)
+
+    async def run(self) -> None:
+        limits = self.srv.limits
+        while True:
+            timeout = limits.hello_timeout_s if self.stream is None else None
+            try:
+                msg = await self.ws.receive(timeout=timeout)
+            except asyncio.TimeoutError:
+                raise ProtocolError("hello_timeout", f"no hello within {limits.hello_timeout_s:g} s") from None
+            if msg.type in (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED, WSMsgType.ERROR):
+                return
+            if self.stream is None:
+                if msg.type == WSMsgType.BINARY:
+                    raise ProtocolError("no_hello", 'binary audio before the hello: send {"type": "hello", '
+                                        '"sample_rate": ..., "format": ...} first')
+                await self._start(parse_hello(msg.data, limits))
+            elif msg.type == WSMsgType.BINARY:
+                await self._audio(msg.data)
+            else:
+                parse_control(msg.data, limits)  # "end" is the only control message
+                await self._end()
+
+    async def _start(self, hello: Hello) -> None:
+        try:
+            stream = await self.srv.worker.call(lambda: new_stream(hello.sample_rate, hello.fps, hello.mouth_set))
+        except ValueError as e:
+            code = {"rate": "unsupported_rate", "fps": "unsupported_fps", "mouth": "unsupported_mouth_set"}
+            which = next((c for k, c in code.items() if k in str(e).lower()), "bad_hello")
+            raise ProtocolError(which, f"the engine refused the hello: {e}") from None
+        self.stream, self.hello = stream, hello
+        self.decoder = PcmDecoder(hello)
+        limits = self.srv.limits
+        self.governor = RateGovernor(hello.sample_rate, limits.max_speed, limits.burst_ms, time.monotonic())
+        self.frames = 0
+        self.srv.counters["streams"] += 1
+        from live2d_sync.visemes import MOUTH_SETS as SETS
+        ready = ready_message(hello, stream.lookahead_ms, SETS[hello.mouth_set], self.room.name)
+        self.room.ready = ready
+        await self._emit(ready)
+
+    async def _audio(self, data: bytes) -> None:
+        limits = self.srv.limits
+        if len(data) > limits.max_message_bytes:
+            raise ProtocolError("too_large", f"audio message of {len(data)} bytes is over the limit of "
+                                f"{limits.max_message_bytes}: send smaller chunks (20 ms is typical)")
+        x = self.decoder.feed(data)
+        wait_s = self.governor.wait_s(self.decoder.samples, time.monotonic())
+        if wait_s > 0:
+            await asyncio.sleep(wait_s)
+        step = max(1, int(self.hello.sample_rate * limits.max_push_ms / 1000))
+        for piece in split_samples(x, step):
+            frames = await self.srv.worker.push(self.stream, piece)
+            await self._frames(frames)
+
+    async def _frames(self, frames) -> None:
+        for f in frames:
+            await self._emit(viseme_message(f))
+        self.frames += len(frames)
+        self.srv.counters["frames"] += len(frames)
+
+    async def _end(self) -> None:
+        await self._frames(await self.srv.worker.flush(self.stream))
+        duration_ms = 1000.0 * self.decoder.samples / self.hello.sample_rate
+        msg = end_message(self.frames, duration_ms)
+        if self.decoder.pending_bytes:
+            msg["dropped_bytes"] = self.decoder.pending_bytes
+        self.stream = None
+        self.room.ready = None
+        await self._emit(msg)
+
+    def leave(self) -> None:
+        if self.room is None:
+            return
+        if self.stream is not None:
+            # Watchers (an OBS page) learn that the stream is over and rest the mouth.
+            duration_ms = 1000.0 * self.decoder.samples / self.hello.sample_rate
+            msg = end_message(self.frames, duration_ms, reason="disconnected")
+            self.room.broadcast(dumps(msg), msg)
+            self.stream = None
+        self.srv.hub.leave_publisher(self.room, self)
+
+
+class _Watcher:
+    counts = True
+
+    def __init__(self, ws: web.WebSocketResponse, maxlen: int):
+        self.ws = ws
+        self.queue = EventQueue(maxlen)
+        self.wake = asyncio.Event()
+
+    def deliver(self, text: str, event: dict[str, Any]) -> None:
+        self.queue.put(text)
+        self.wake.set()
+
+    async def run(self) -> None:
+        while True:
+            await self.wake.wait()
+            self.wake.clear()
+            for text in self.queue.take():
+                await self.ws.send_str(text)
+
+
+async def _read_until_closed(ws: web.WebSocketResponse, what: str) -> None:
+    async for msg in ws:
+        if msg.type in (WSMsgType.TEXT, WSMsgType.BINARY):
+            raise ProtocolError("bad_message", f"{what} only receive; they send no messages")
+
+
+async def _run_with_sender(ws: web.WebSocketResponse, sender, what: str) -> None:
+    task = asyncio.get_running_loop().create_task(sender)
+    try:
+        reader = asyncio.ensure_future(_read_until_closed(ws, what))
+        done, _ = await asyncio.wait({task, reader}, return_when=asyncio.FIRST_COMPLETED)
+        if reader in done:
+            reader.result()
+        else:
+            reader.cancel()
+            task.result()
+    finally:
+        task.cancel()
+
+
+async def handle_watch(request: web.Request) -> web.WebSocketResponse:
+    srv = request.app[SERVER]
+    ws = await _prepare(request)
+    watcher = _Watcher(ws, srv.limits.watcher_queue_events)
+    try:
+        with _Connection(srv):
+            room = srv.hub.join_subscriber(request.query.get("room"), watcher)
+            try:
+                await ws.send_str(dumps({"type": "watching", "protocol": PROTOCOL_VERSION, "room": room.name,
+                                         "streaming": room.ready is not None}))
+                if room.ready is not None:
+                    watcher.deliver(dumps(room.ready), room.ready)
+                await _run_with_sender(ws, watcher.run(), "watchers")
+            finally:
+                srv.hub.leave_subscriber(room, watcher)
+    except ProtocolError as e:
+        await _fail(ws, e)
+    except (ConnectionError, asyncio.CancelledError):
+        pass
+    except Exception as e:
+        log.exception("watch failed")
+        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
+    return ws
+
+
+async def handle_obs(request: web.Request) -> web.WebSocketResponse:
+    srv = request.app[SERVER]
+    ws = await _prepare(request)
+    try:
+        with _Connection(srv):
+            room_name = validate_room(request.query.get("room"))
+            art = await srv.art(request.query.get("character") or srv.default_character())
+            key = (room_name, art.name)
+            n_viewers = sum(len(s.viewers) for (r, _), s in srv.stages.items() if r == room_name)
+            existing = srv.hub.rooms.get(room_name)
+            n_watchers = sum(1 for s in existing.subscribers if getattr(s, "counts", True)) if existing else 0
+            if n_viewers + n_watchers >= srv.limits.max_watchers_per_room:
+                raise ProtocolError("too_many_watchers",
+                                    f"room {room_name!r} has its limit of {srv.limits.max_watchers_per_room} watchers")
+            stage = srv.stages.get(key)
+            if stage is None:
+                stage = Stage(None, art)
+                stage.room = srv.hub.join_subscriber(room_name, stage, count_as_watcher=False)
+                srv.stages[key] = stage
+            w, h = art.size
+            await ws.send_str(dumps({"type": "stage", "protocol": PROTOCOL_VERSION, "room": room_name,
+                                     "character": art.name, "width": w, "height": h}))
+            viewer = Viewer(ws.send_bytes, ws.send_str)
+            stage.add_viewer(viewer)
+            try:
+                await _run_with_sender(ws, viewer.run(), "OBS viewers")
+            finally:
+                stage.remove_viewer(viewer)
+                if not stage.viewers and srv.stages.get(key) is stage:
+                    del srv.stages[key]
+                    await stage.close()
+                    srv.hub.leave_subscriber(stage.room, stage)
+    except ProtocolError as e:
+        await _fail(ws, e)
+    except (ConnectionError, asyncio.CancelledError):
+        pass
+    except Exception as e:
+        log.exception("obs failed")
+        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
+    return ws
+
+
+# --- HTTP --------------------------------------------------------------------------------------
+
+async def _page(request: web.Request, name: str) -> web.Response:
+    srv = request.app[SERVER]
+    try:
+        if "room" in request.query:
+            validate_room(request.query["room"])
+        if name == "obs.html" and "character" in request.query:
+            validate_character(request.query["character"])
+    except ProtocolError as e:
+        return _json_error(e)
+    resp = web.FileResponse(STATIC / name)
+    # The pages carry no secrets, but a browser must not keep one with a token in its URL.
+    resp.headers["Cache-Control"] = "no-store"
+    resp.headers["Referrer-Policy"] = "no-referrer"
+    return resp
+
+
+async def handle_index(request):
+    return await _page(request, "index.html")
+
+
+async def handle_mic(request):
+    return await _page(request, "mic.html")
+
+
+async def handle_obs_page(request):
+    return await _page(request, "obs.html")
+
+
+STATIC_TYPES = {".js": "text/javascript", ".html": "text/html", ".css": "text/css", ".png": "image/png"}
+
+
+async def handle_static(request: web.Request) -> web.Response:
+    name = request.match_info["name"]
+    path = STATIC / name
+    # Only plain names of files that ship in server/static: no directories, no dot-dot.
+    if "/" in name or "\\" in name or name.startswith(".") or Path(name).suffix not in STATIC_TYPES \
+            or not path.is_file():
+        return _json_error(ProtocolError("not_found", f"no static file {name!r}"))
+    resp = web.FileResponse(path, headers={"Content-Type": STATIC_TYPES[path.suffix]})
+    resp.headers["Cache-Control"] = "no-cache"
+    return resp
+
+
+async def handle_info(request: web.Request) -> web.Response:
+    srv = request.app[SERVER]
+    lim = srv.limits
+    try:
+        default = srv.default_character()
+    except Exception:
+        default = None
+    return web.json_response({
+        "protocol": PROTOCOL_VERSION, "version": __version__, "fps": 24, "mouth_set": "canonical",
+        "mouth_sets": list(MOUTH_SETS), "formats": list(FORMATS), "export_formats": list(EXPORT_TYPES),
+        "lookahead_ms": srv.lookahead_ms, "characters": srv.list_characters(), "default_character": default,
+        "limits": {"min_sample_rate": lim.min_sample_rate, "max_sample_rate": lim.max_sample_rate,
+                   "max_channels": lim.max_channels, "max_message_bytes": lim.max_message_bytes,
+                   "max_hello_bytes": lim.max_hello_bytes, "max_upload_bytes": lim.max_upload_bytes},
+    })
+
+
+async def handle_character(request: web.Request) -> web.Response:
+    srv = request.app[SERVER]
+    try:
+        art = await srv.art(request.match_info["name"])
+    except ProtocolError as e:
+        return _json_error(e)
+    w, h = art.size
+    return web.json_response({"name": art.name, "width": w, "height": h})
+
+
+async def handle_stats(request: web.Request) -> web.Response:
+    srv = request.app[SERVER]
+    return web.json_response({
+        "uptime_s": round(time.monotonic() - srv.started_s, 3), "connections": srv.connections,
+        "rooms": len(srv.hub.rooms), "stages": len(srv.stages), "counters": srv.counters,
+        "engine": srv.worker.stats(), "rss_bytes": rss_bytes(),
+        "encodes": {name: art.encodes for name, art in srv.arts.items()},
+        "viewer_frames_dropped": sum(v.dropped for s in srv.stages.values() for v in s.viewers),
+    })
+
+
+def rss_bytes(pid: int | str = "self") -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def _export_params(query) -> tuple[str, float, str]:
+    fmt = query.get("format", "json")
+    if fmt not in EXPORT_TYPES:
+        raise ProtocolError("bad_format", f"format {fmt!r} is not one of {', '.join(EXPORT_TYPES)}")
+    ms = query.get("mouth_set", "canonical")
+    if ms not in MOUTH_SETS:
+        raise ProtocolError("unsupported_mouth_set", f"mouth_set {ms!r} is not one of {', '.join(MOUTH_SETS)}")
+    try:
+        fps = float(query.get("fps", "24"))
+    except ValueError:
+        raise ProtocolError("unsupported_fps", f"fps {query.get('fps')!r} is not a number") from None
+    if not 1 <= fps <= 120:
+        raise ProtocolError("unsupported_fps", f"fps {fps:g} is not supported: use 1..120")
+    return fmt, fps, ms
+
+
+_SUFFIX = re.compile(r"^\.[A-Za-z0-9]{1,8}$")
+
+
+def _suffix(filename: str | None) -> str:
+    # Only a short alphanumeric extension of the client's file name reaches the file system,
+    # as a hint for the decoder.
+    suf = Path(filename or "").suffix
+    return suf.lower() if _SUFFIX.match(suf) else ".bin"
+
+
+async def _read_upload(request: web.Request, limit: int) -> tuple[bytes, str]:
+    too_large = ProtocolError("too_large", f"upload is over the limit of {limit} bytes")
+    if request.content_length is not None and request.content_length > limit + 64 * 1024:
+        raise too_large
+    if request.content_type.startswith("multipart/"):
+        reader = await request.multipart()
+        async for part in reader:
+            if part.name in ("file", "audio"):
+                data = bytearray()
+                while chunk := await part.read_chunk(1 << 16):
+                    data += chunk
+                    if len(data) > limit:
+                        raise too_large
+                return bytes(data), _suffix(part.filename)
+        raise ProtocolError("bad_audio", "multipart upload has no 'file' field")
+    data = bytearray()
+    while chunk := await request.content.read(1 << 16):
+        data += chunk
+        if len(data) > limit:
+            raise too_large
+    return bytes(data), _suffix(request.query.get("name"))
+
+
+def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str):
+    """The same track ``live2d-sync export`` gives for the file: the upload goes through the
+    same file reader at its own rate."""
+    import tempfile
+
+    from live2d_sync.audio import AudioError
+    from live2d_sync.lipsync import track_file
+    fps_arg: float | int = int(fps) if float(fps).is_integer() else fps
+    with tempfile.NamedTemporaryFile(suffix=suffix, prefix="live2d-upload-") as tmp:
+        tmp.write(data)
+        tmp.flush()
+        try:
+            return track_file(tmp.name, fps=fps_arg, mouth_set=mouth_set)
+        except AudioError as e:
+            raise AudioError(str(e).replace(tmp.name, "upload")) from None
+
+
+def _export(data: bytes, fmt: str, fps: float, mouth_set: str, suffix: str) -> str:
+    from live2d_sync.audio import AudioError
+    from live2d_sync.export import format_track
+    try:
+        track = _track_upload(data, fps, mouth_set, suffix)
+    except AudioError as e:
+        raise ProtocolError("bad_audio", f"could not use the upload: {e}") from None
+    except ValueError as e:  # the engine refused fps or mouth set
+        raise ProtocolError("unsupported_fps" if "fps" in str(e) else "bad_format", str(e)) from None
+    return format_track(track, fmt)
+
+
+async def handle_export(request: web.Request) -> web.Response:
+    srv = request.app[SERVER]
+    try:
+        fmt, fps, ms = _export_params(request.query)
+        data, suffix = await _read_upload(request, srv.limits.max_upload_bytes)
+        if not data:
+            raise ProtocolError("bad_audio", "the upload is empty: POST the audio file as the body")
+        loop = asyncio.get_running_loop()
+        # One export at a time, on its own thread: a long file must not hold up live streams'
+        # engine rounds.
+        async with srv.export_lock:
+            text = await loop.run_in_executor(srv.export_executor, _export, data, fmt, fps, ms, suffix)
+    except ProtocolError as e:
+        return _json_error(e)
+    return web.Response(text=text, content_type=EXPORT_TYPES[fmt])
+
+
+# --- app ---------------------------------------------------------------------------------------
+
+def make_app(config: ServerConfig | None = None) -> web.Application:
+    config = config or ServerConfig()
+    config.check()
+    srv = Server(config)
+    # The upload limit is enforced while reading (for a JSON error); aiohttp's own is a backstop.
+    app = web.Application(middlewares=[security_middleware], client_max_size=config.limits.max_upload_bytes + (1 << 20))
+    app[SERVER] = srv
+    app.router.add_get("/", handle_index)
+    app.router.add_get("/mic", handle_mic)
+    app.router.add_get("/obs", handle_obs_page)
+    app.router.add_get("/static/{name}", handle_static)
+    app.router.add_get("/v1/info", handle_info)
+    app.router.add_get("/v1/stats", handle_stats)
+    app.router.add_get("/v1/characters/{name}", handle_character)
+    app.router.add_post("/v1/export", handle_export)
+    app.router.add_get("/v1/stream", handle_stream)
+    app.router.add_get("/v1/watch", handle_watch)
+    app.router.add_get("/v1/obs", handle_obs)
+    app.on_startup.append(_on_startup)
+    app.on_shutdown.append(_on_shutdown)
+    app.on_cleanup.append(_on_cleanup)
+    return app
+
+
+async def _on_startup(app: web.Application) -> None:
+    srv = app[SERVER]
+    srv.worker.start()
+    if srv.config.preload:
+        probe = await srv.worker.call(lambda: new_stream(48000, 24, "canonical"))
+        srv.lookahead_ms = float(probe.lookahead_ms)
+        try:
+            await srv.art(srv.default_character())
+        except Exception as e:  # the visemes still stream; only OBS frames need the art
+            log.warning("default character not loaded: %s", e)
+
+
+async def _on_shutdown(app: web.Application) -> None:
+    # Going-away lets OBS pages reconnect by themselves when the server comes back.
+    for ws in list(app[SERVER].sockets):
+        try:
+            await ws.close(code=CLOSE_GOING_AWAY, message=b"server shutting down")
+        except Exception:
+            pass
+
+
+async def _on_cleanup(app: web.Application) -> None:
+    srv = app[SERVER]
+    for stage in list(srv.stages.values()):
+        await stage.close()
+    await srv.worker.close()
+    srv.render_executor.shutdown(wait=False, cancel_futures=True)
+    srv.export_executor.shutdown(wait=False, cancel_futures=True)
+
+
+@dataclass
+class RunningServer:
+    runner: web.AppRunner
+    app: web.Application
+    host: str
+    port: int
+
+    @property
+    def http_url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return "ws" + self.http_url[4:]
+
+    async def close(self) -> None:
+        await self.runner.cleanup()
+
+
+async def start_server(config: ServerConfig | None = None) -> RunningServer:
+    """Start serving on config.host:config.port (0 picks a free port) and return once bound."""
+    config = config or ServerConfig()
+    app = make_app(config)
+    runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=2.0)
+    await runner.setup()
+    site = web.TCPSite(runner, config.host, config.port, reuse_address=True)
+    await site.start()
+    port = site._server.sockets[0].getsockname()[1]  # the real port when config.port is 0
+    return RunningServer(runner, app, config.host, port)
+
+
+CLOSE_CODES = {"normal": CLOSE_NORMAL, "going_away": CLOSE_GOING_AWAY}

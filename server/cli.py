@@ -1,0 +1,189 @@
+"""``live2d-sync serve`` and ``live2d-sync stream``.
+
+``live2d_sync.cli`` calls ``add_commands(subparsers)``; ``python -m server`` runs the same two
+commands without it. Heavy imports stay inside the handlers so ``--help`` is instant.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+TOKEN_ENV = "LIVE2D_SYNC_TOKEN"
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve", help="run the live service: mic page, OBS page, websockets, export",
+        description="Run the live lip-sync service. Open the printed mic page (or run `live2d-sync stream`) "
+                    "and add the OBS page as a browser source.")
+    p.add_argument("--host", default=DEFAULT_HOST, help="address to bind (default %(default)s; any non-loopback "
+                   "address needs --token)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="port (default %(default)s; 0 picks a free one)")
+    p.add_argument("--token", default=None, help=f"require this token on every request (?token= or "
+                   f"'Authorization: Bearer'); default ${TOKEN_ENV}")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="also accept websockets from pages of this origin (repeatable)")
+    p.add_argument("--character", default=None, help="default character of the OBS page")
+    p.add_argument("--room", default="main", help="room shown in the printed URLs (default %(default)s)")
+    p.add_argument("--max-rooms", type=int, default=None, help="rooms open at once")
+    p.add_argument("--max-connections", type=int, default=None, help="websockets open at once")
+    p.add_argument("--max-watchers", type=int, default=None, help="watchers and OBS viewers per room")
+    p.add_argument("-v", "--verbose", action="store_true", help="log each connection's errors")
+    p.set_defaults(func=serve_command)
+
+    s = subparsers.add_parser(
+        "stream", help="stream the microphone (or a file, paced in real time) to a room",
+        description="Publish audio to a running server's room and print the visemes as they come back.")
+    s.add_argument("--room", default="main", help="room name (default %(default)s)")
+    s.add_argument("--file", default=None, metavar="PATH",
+                   help="stream this audio file in real time instead of the microphone; '-' reads stdin "
+                        "(a whole file, or raw s16le mono with --raw-rate)")
+    s.add_argument("--raw-rate", type=int, default=None, metavar="HZ", help="stdin is raw s16le mono at this rate")
+    s.add_argument("--fast", action="store_true", help="with --file: do not pace in real time")
+    s.add_argument("--url", default=None, help=f"server URL (default http://{DEFAULT_HOST}:{DEFAULT_PORT})")
+    s.add_argument("--token", default=None, help=f"token of the server (default ${TOKEN_ENV})")
+    s.add_argument("--mouth-set", default=None, choices=["canonical", "rhubarb", "preston-blair"])
+    s.add_argument("--fps", type=float, default=None)
+    s.add_argument("--device", default=None, help="sounddevice input device (name or index)")
+    s.add_argument("--rate", type=int, default=None, help="microphone sample rate (default: the device's)")
+    s.add_argument("--json", action="store_true", help="print every event as a JSON line")
+    s.set_defaults(func=stream_command)
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    from dataclasses import replace
+
+    from .app import ServerConfig, start_server
+    from .protocol import Limits
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    limits = Limits()
+    overrides = {k: v for k, v in (("max_rooms", args.max_rooms), ("max_connections", args.max_connections),
+                                   ("max_watchers_per_room", args.max_watchers)) if v is not None}
+    limits = replace(limits, **overrides)
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
+                          default_character=args.character, limits=limits)
+    try:
+        config.check()
+    except ValueError as e:
+        print(f"live2d-sync serve: {e}", file=sys.stderr)
+        return 2
+
+    async def main() -> None:
+        import signal
+        try:
+            running = await start_server(config)
+        except OSError as e:
+            raise SystemExit(f"live2d-sync serve: cannot listen on {args.host}:{args.port}: {e.strerror or e}")
+        from .app import SERVER
+        s = running.app[SERVER]
+        character = args.character or _default_character_name(s)
+        q = f"&token={token}" if token else ""
+        base, wsb = running.http_url, running.ws_url
+        size = ""
+        if character in s.arts:
+            w, h = s.arts[character].size
+            size = f"   (browser source size {w}x{h})"
+        print(f"live2d-sync serving on {base}  (protocol v1, lookahead {s.lookahead_ms:.0f} ms)")
+        print(f"  mic page:    {base}/mic?room={args.room}{q}")
+        print(f"  OBS source:  {base}/obs?room={args.room}&character={character}{q}{size}")
+        print(f"  publish:     {wsb}/v1/stream?room={args.room}{q}   (or: live2d-sync stream --room {args.room})")
+        print(f"  watch:       {wsb}/v1/watch?room={args.room}{q}")
+        print(f"  export:      curl --data-binary @speech.wav '{base}/v1/export?format=json{q}'")
+        print("Ctrl-C stops.", flush=True)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, stop.set)
+            except NotImplementedError:
+                pass
+        await stop.wait()
+        await running.close()
+
+    try:
+        asyncio.run(main())
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def _default_character_name(s) -> str:
+    try:
+        return s.default_character()
+    except Exception:
+        return "default"
+
+
+def stream_command(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+    import signal
+
+    from .client import StreamError, stream_file, stream_mic, stream_stdin_raw
+
+    url = args.url or f"http://{DEFAULT_HOST}:{DEFAULT_PORT}"
+    if url.startswith("http"):
+        url = "ws" + url[4:]
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    tty = sys.stdout.isatty() and not args.json
+
+    def on_event(ev: dict) -> None:
+        if args.json:
+            print(json.dumps(ev), flush=True)
+        elif ev.get("type") == "viseme" and tty:
+            bar = "#" * int(round(10 * float(ev.get("intensity", 0))))
+            sys.stdout.write(f"\r  frame {ev['frame']:6d}  {ev['t_ms'] / 1000:8.2f} s  {ev['viseme']:<8} {bar:<10}")
+            sys.stdout.flush()
+
+    kw = dict(token=token, mouth_set=args.mouth_set, fps=args.fps, on_event=on_event)
+
+    async def main():
+        if args.file == "-" and args.raw_rate:
+            return await stream_stdin_raw(url, args.room, args.raw_rate, **kw)
+        if args.file == "-":
+            return await stream_file(url, args.room, sys.stdin.buffer.read(), realtime=not args.fast, **kw)
+        if args.file:
+            return await stream_file(url, args.room, args.file, realtime=not args.fast, **kw)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        try:
+            loop.add_signal_handler(signal.SIGINT, stop.set)
+        except NotImplementedError:
+            pass
+        if tty:
+            print(f"streaming the microphone to room {args.room!r}; Ctrl-C stops")
+        return await stream_mic(url, args.room, sample_rate=args.rate, device=args.device, stop=stop, **kw)
+
+    try:
+        result = asyncio.run(main())
+    except StreamError as e:
+        print(f"\nlive2d-sync stream: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:
+        print(f"\nlive2d-sync stream: cannot connect to {url}: {e}", file=sys.stderr)
+        return 1
+    except Exception as e:  # sounddevice without a device, an unreadable file, ...
+        print(f"\nlive2d-sync stream: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    if not args.json:
+        lat = result.latencies_ms()
+        extra = f", latency p50 {float(__import__('numpy').median(lat)):.0f} ms" if len(lat) else ""
+        end = result.end or {}
+        print(f"\n{len(result.frames)} frames, {end.get('duration_ms', 0) / 1000:.2f} s of audio{extra}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m server")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_commands(sub)
+    args = parser.parse_args(argv)
+    return args.func(args)

@@ -1,0 +1,261 @@
+"""The protocol core without I/O: hello validation, PCM decoding, rooms, limits."""
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from server.protocol import (
+    ERRORS, EventQueue, Hello, Hub, Limits, PcmDecoder, ProtocolError, RateGovernor, dumps, parse_control,
+    parse_hello, split_samples, validate_character, validate_room, viseme_message,
+)
+
+
+def hello(**kw):
+    d = {"type": "hello", "sample_rate": 48000, "format": "pcm16", "channels": 1}
+    d.update(kw)
+    return json.dumps({k: v for k, v in d.items() if v is not ...})
+
+
+def code_of(fn, *args):
+    with pytest.raises(ProtocolError) as e:
+        fn(*args)
+    return e.value.code
+
+
+def test_hello_defaults():
+    """A minimal hello gets pcm16 mono, the canonical set at 24 fps."""
+    h = parse_hello('{"type": "hello", "sample_rate": 16000}')
+    assert h == Hello(sample_rate=16000, format="pcm16", channels=1, mouth_set="canonical", fps=24.0)
+
+
+def test_hello_options():
+    """mouth_set and fps are taken from the hello."""
+    h = parse_hello(hello(format="f32", mouth_set="rhubarb", fps=30))
+    assert (h.format, h.mouth_set, h.fps) == ("f32", "rhubarb", 30.0)
+
+
+@pytest.mark.parametrize("text,code", [
+    ("not json", "bad_json"),
+    ("[1, 2]", "bad_json"),
+    ('{"type": "end"}', "bad_hello"),
+    ('{"sample_rate": 48000}', "bad_hello"),
+    ('{"type": "hello"}', "bad_hello"),
+    (hello(sample_rate="48000"), "bad_hello"),
+    (hello(sample_rate=True), "bad_hello"),
+    (hello(sample_rate=44100.5), "bad_hello"),
+    (hello(sample_rate=4000), "unsupported_rate"),
+    (hello(sample_rate=192000), "unsupported_rate"),
+    (hello(sample_rate=0), "unsupported_rate"),
+    (hello(sample_rate=-48000), "unsupported_rate"),
+    (hello(format="mp3"), "unsupported_format"),
+    (hello(format=16), "bad_hello"),
+    (hello(channels=0), "unsupported_channels"),
+    (hello(channels=True), "bad_hello"),
+    (hello(channels="1"), "bad_hello"),
+    (hello(mouth_set="disney"), "unsupported_mouth_set"),
+    (hello(mouth_set=["canonical"]), "bad_hello"),
+    (hello(fps=0), "unsupported_fps"),
+    (hello(fps="24"), "bad_hello"),
+    (hello(extra=1), "bad_hello"),
+])
+def test_bad_hello_codes(text, code):
+    """Each malformed or unsupported hello gets its own error code."""
+    assert code_of(parse_hello, text) == code
+
+
+def test_error_messages_name_the_problem():
+    """An error message names the field and the value that was wrong."""
+    with pytest.raises(ProtocolError) as e:
+        parse_hello(hello(sample_rate=4000))
+    assert "4000" in e.value.message and "sample_rate" in e.value.message
+    with pytest.raises(ProtocolError) as e:
+        parse_hello(hello(format="mp3"))
+    assert "mp3" in e.value.message and "pcm16" in e.value.message
+
+
+def test_float_integral_rate_accepted():
+    """48000.0 is a valid rate (JSON has one number type)."""
+    assert parse_hello(hello(sample_rate=48000.0)).sample_rate == 48000
+
+
+def test_oversized_hello():
+    """A hello over the size limit is too_large, before it is parsed."""
+    big = '{"type": "hello", "sample_rate": 48000, "client": "' + "x" * 5000 + '"}'
+    assert code_of(parse_hello, big) == "too_large"
+
+
+def test_control_messages():
+    """After the hello, only end is a valid text message."""
+    assert parse_control('{"type": "end"}')["type"] == "end"
+    assert code_of(parse_control, hello()) == "bad_message"
+    assert code_of(parse_control, '{"type": "pause"}') == "bad_message"
+    assert code_of(parse_control, "{") == "bad_json"
+
+
+def test_every_error_code_has_close_and_status():
+    """Each code maps to a websocket close code and an HTTP status."""
+    for code, (close, status) in ERRORS.items():
+        assert 1000 <= close < 5000 and 400 <= status < 600
+        err = ProtocolError(code, "x")
+        assert err.to_message() == {"type": "error", "code": code, "message": "x"}
+
+
+@pytest.mark.parametrize("name", ["main", "room-1", "A_b", "x" * 64])
+def test_valid_names(name):
+    """Room and character names of [A-Za-z0-9_-] are accepted."""
+    assert validate_room(name) == name and validate_character(name) == name
+
+
+@pytest.mark.parametrize("name", ["", None, "../etc", "a/b", "a.b", "..", "x" * 65, "a b", "é", 5, "a\x00"])
+def test_invalid_names(name):
+    """Names that could be paths, or are empty, too long or not strings, are refused."""
+    assert code_of(validate_room, name) == "bad_room"
+    assert code_of(validate_character, name) == "bad_character"
+
+
+def test_pcm16_decoding():
+    """pcm16 little-endian decodes to float32 in [-1, 1)."""
+    d = PcmDecoder(Hello(16000))
+    x = d.feed(struct.pack("<4h", 0, 16384, -32768, 32767))
+    assert x.dtype == np.float32
+    assert np.allclose(x, [0, 0.5, -1, 32767 / 32768])
+    assert d.samples == 4
+
+
+def test_odd_length_pcm_carried_over():
+    """A sample split across two messages decodes the same as whole messages."""
+    rng = np.random.default_rng(0)
+    data = (rng.integers(-32768, 32767, 1000, dtype=np.int16)).astype("<i2").tobytes()
+    whole = PcmDecoder(Hello(16000)).feed(data)
+    d = PcmDecoder(Hello(16000))
+    parts = [d.feed(data[i:i + 7]) for i in range(0, len(data), 7)]
+    assert np.array_equal(np.concatenate(parts), whole)
+    assert d.pending_bytes == 0
+
+
+def test_trailing_partial_sample_is_pending():
+    """A lone byte is held, not decoded."""
+    d = PcmDecoder(Hello(16000))
+    assert len(d.feed(b"\x01")) == 0 and d.pending_bytes == 1
+    assert len(d.feed(b"\x00")) == 1 and d.pending_bytes == 0
+
+
+def test_f32_and_stereo_downmix():
+    """f32 stereo is mixed down to mono and clipped to [-1, 1]."""
+    d = PcmDecoder(Hello(48000, format="f32", channels=2))
+    x = d.feed(np.array([1.0, 0.0, 0.5, 0.5, 3.0, 3.0], "<f4").tobytes())
+    assert np.allclose(x, [0.5, 0.5, 1.0]) and d.samples == 3
+
+
+def test_f32_nan_refused():
+    """NaN samples are bad_audio, not passed to the engine."""
+    d = PcmDecoder(Hello(48000, format="f32"))
+    assert code_of(d.feed, np.array([0.0, np.nan], "<f4").tobytes()) == "bad_audio"
+
+
+def test_rate_governor():
+    """Real-time audio never waits; audio far ahead of the clock waits at max_speed."""
+    g = RateGovernor(1000, max_speed=2.0, burst_ms=1000, start_s=0.0)
+    assert g.wait_s(1000, 0.0) == 0.0          # within the burst
+    assert g.wait_s(500, 0.5) == 0.0           # real time
+    assert g.wait_s(3000, 0.0) == pytest.approx(1.0)  # 2 s beyond the burst at 2x
+
+
+def test_split_samples():
+    """Long pushes are sliced; short ones pass whole."""
+    x = np.arange(10, dtype=np.float32)
+    assert [len(p) for p in split_samples(x, 4)] == [4, 4, 2]
+    assert len(split_samples(x[:0], 4)) == 1
+
+
+class Sub:
+    counts = True
+
+    def __init__(self):
+        self.got = []
+
+    def deliver(self, text, event):
+        self.got.append(text)
+
+
+def test_rooms_one_publisher():
+    """A room takes one publisher at a time; any number of subscribers."""
+    hub = Hub()
+    a, b = object(), object()
+    room = hub.join_publisher("r", a)
+    assert code_of(hub.join_publisher, "r", b) == "room_busy"
+    subs = [Sub() for _ in range(5)]
+    for s in subs:
+        hub.join_subscriber("r", s)
+    room.broadcast("x", {})
+    assert all(s.got == ["x"] for s in subs)
+    hub.leave_publisher(room, a)
+    assert hub.join_publisher("r", b) is room
+
+
+def test_subscriber_before_publisher():
+    """A subscriber can join an empty room and gets the events of a later publisher."""
+    hub = Hub()
+    s = Sub()
+    room = hub.join_subscriber("later", s)
+    assert hub.join_publisher("later", object()) is room
+    room.broadcast("e", {})
+    assert s.got == ["e"]
+
+
+def test_rooms_removed_when_empty():
+    """A room is forgotten when its last member leaves."""
+    hub = Hub()
+    s = Sub()
+    room = hub.join_subscriber("r", s)
+    hub.leave_subscriber(room, s)
+    assert hub.rooms == {}
+
+
+def test_room_limits():
+    """The room count and the watchers per room are bounded."""
+    hub = Hub(Limits(max_rooms=2, max_watchers_per_room=2))
+    hub.join_subscriber("a", Sub())
+    hub.join_subscriber("b", Sub())
+    assert code_of(hub.join_subscriber, "c", Sub()) == "too_many_rooms"
+    assert code_of(hub.join_publisher, "c", object()) == "too_many_rooms"
+    hub.join_subscriber("a", Sub())
+    assert code_of(hub.join_subscriber, "a", Sub()) == "too_many_watchers"
+    assert code_of(hub.join_subscriber, "../x", Sub()) == "bad_room"
+
+
+def test_event_queue_bounded():
+    """A slow watcher's queue keeps the newest events and reports how many it dropped."""
+    q = EventQueue(3)
+    for i in range(10):
+        q.put(str(i))
+    out = q.take()
+    assert json.loads(out[0]) == {"type": "lagged", "dropped": 7}
+    assert out[1:] == ["7", "8", "9"]
+    assert q.take() == []
+
+
+@dataclass(frozen=True)
+class _FrameLike:
+    # Only the attributes viseme_message reads: this mirrors the engine's Frame contract.
+    frame: int
+    t_ms: float
+    viseme: str
+    canonical: str
+    probabilities: dict
+    intensity: float
+
+    def to_dict(self):
+        return {"frame": self.frame, "t": self.t_ms / 1000, "viseme": self.viseme,
+                "probabilities": self.probabilities, "intensity": self.intensity}
+
+
+def test_viseme_message_is_export_entry_with_t_ms():
+    """A viseme event is the export entry with t (s) replaced by t_ms, plus type and canonical."""
+    f = _FrameLike(3, 125.0, "Ah", "Ah", {"Ah": 0.9, "Neutral": 0.1}, 0.7)
+    m = viseme_message(f)
+    assert m == {"type": "viseme", "frame": 3, "t_ms": 125.0, "viseme": "Ah", "canonical": "Ah",
+                 "probabilities": {"Ah": 0.9, "Neutral": 0.1}, "intensity": 0.7}
+    assert json.loads(dumps(m)) == m
