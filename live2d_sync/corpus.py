@@ -30,6 +30,9 @@ MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "o
 FLITE_VARIANTS = ((100, 100), (80, 100), (125, 100), (100, 85), (100, 120), (112, 110), (90, 92))
 FESTIVAL_DIPHONE_VARIANTS = ((100, 100), (85, 100), (118, 100))
 ESPEAK_VARIANTS = ((100, 100), (80, 90), (120, 110), (110, 70), (90, 130))
+# espeak-ng has eight English accents and a dozen speaker variants of each; every sentence
+# takes one variant per accent, so all 104 combinations are heard without rendering each.
+ESPEAK_SPEAKERS = ("", "+m1", "+m3", "+m5", "+m7", "+f1", "+f2", "+f3", "+f4", "+f5")
 
 
 @dataclass(frozen=True)
@@ -65,7 +68,7 @@ def voice_plan(engines: tuple[str, ...] = ("flite", "festival", "espeak")) -> li
             plan.append(("festival", v, ((100, 100),) if v.endswith("hts") else FESTIVAL_DIPHONE_VARIANTS))
     if "espeak" in engines and have["espeak"]:
         from . import tts_espeak
-        plan += [("espeak", v, ESPEAK_VARIANTS) for v in tts_espeak.list_voices()]
+        plan += [("espeak", v, ESPEAK_VARIANTS) for v in tts_espeak.list_voices() if "+" not in v]
     return plan
 
 
@@ -138,8 +141,9 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
         per_voice: dict[tts.Voice, list[Sentence]] = {}
         for s in sentences:
             rng = random.Random(_seed(engine, name, s.id))
+            speaker = name + (rng.choice(ESPEAK_SPEAKERS) if engine == "espeak" else "")
             for rate, pitch in rng.sample(variants, min(variants_per_voice, len(variants))):
-                v = tts.Voice(engine, name, rate, pitch)
+                v = tts.Voice(engine, speaker, rate, pitch)
                 if f"{v.id}__{s.id}" not in done:
                     per_voice.setdefault(v, []).append(s)
         for v, ss in per_voice.items():

@@ -146,6 +146,8 @@ class LipSync:
         hop_energy = energy[:n]
         self._energy = [energy[n:]]
         set_probs = probs @ self._to_set
+        if self.timeline.closed_gain != 1.0:
+            set_probs[:, self._closed_index] *= self.timeline.closed_gain
         labels = set_probs.argmax(axis=1)
         labels = self._rest(labels, hop_energy)
         return labels, (probs @ self._to_canon).astype(np.float32), hop_energy

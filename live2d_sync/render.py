@@ -200,25 +200,35 @@ class Compositor:
     def mouth_thumbnail(self, viseme: str, size_px: int = 96, mouth_set: str | None = None,
                         margin: float = 1.6) -> np.ndarray:
         """size_px x size_px x 4 BGRA crop of the composed face around the mouth."""
-        import cv2
         img = self.compose(viseme, False, mouth_set)
         x, y, half = self.mouth_box(margin)
         H, W = img.shape[:2]
-        pad = np.zeros((H + 4 * half, W + 4 * half, 4), np.uint8)
-        pad[2 * half:2 * half + H, 2 * half:2 * half + W] = img
-        crop = pad[y - half + 2 * half:y + half + 2 * half, x - half + 2 * half:x + half + 2 * half]
+        # Pad with transparency so a mouth near the canvas edge still gets a centred square.
+        pad = np.zeros((H + 2 * half, W + 2 * half, 4), np.uint8)
+        pad[half:half + H, half:half + W] = img
+        crop = pad[y:y + 2 * half, x:x + 2 * half]
         p = resize_premultiplied(premultiply(crop), (size_px, size_px))
         return unpremultiply(p)
 
     def mouth_box(self, margin: float = 1.6) -> tuple[int, int, int]:
-        """(centre x, centre y, half side) in output pixels of a square framing every mouth."""
+        """(centre x, centre y, half side) in output pixels of a square framing every mouth.
+
+        Sized from the sprites' visible pixels, not their canvases, which are often padded.
+        """
         c = self.character
-        s = c.scale
-        half = 8
+        ax, ay = c.mouth_anchor
+        reach = 4.0
         for sp in c.mouths.values():
+            ys, xs = np.nonzero(sp.image[..., 3] > 8)
+            if len(xs) == 0:
+                continue
             h, w = sp.image.shape[:2]
-            half = max(half, int(max(w, h) * c.mouth_scale * s * margin / 2), abs(sp.offset[1]))
-        return round(c.mouth_anchor[0] * s), round(c.mouth_anchor[1] * s), half
+            dx = np.array([xs.min(), xs.max() + 1]) - w / 2
+            dy = np.array([ys.min(), ys.max() + 1]) - h / 2
+            reach = max(reach, float(np.abs(dx * c.mouth_scale + sp.offset[0]).max()),
+                        float(np.abs(dy * c.mouth_scale + sp.offset[1]).max()))
+        s = c.scale
+        return round(ax * s), round(ay * s), max(4, int(math.ceil(reach * margin * s)))
 
     # -- drawing --
 

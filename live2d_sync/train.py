@@ -283,7 +283,7 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             sched.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         scores = evaluate_hops(model, val, d)
         history.append(dict(epoch=epoch + 1, loss=float(np.mean(losses)), **scores,
                             seconds=round(time.time() - te, 1)))

@@ -20,20 +20,36 @@ starts were found by looking at the waveform, and are corrected:
    it). espeak-ng's output hooks (``espeak_ng_SetOutputHooks``) tell, sample by sample, whether
    a sample came from its silence generator, the voiced (formant) generator or the unvoiced (wave)
    one, so the silence is known exactly even for variants with echo (f2-f5, m2), whose "silence"
-   is not digital zero. A silence run that ends exactly at a consonant's event is given to that
-   consonant. (Klatt variants bypass the hooks; there digital zeros are used instead.)
-2. *Vowels after a nasal or liquid* (M N NG L R W Y). espeak emits such a vowel's event only after
-   the vowel's first (transition) part, 10-40 ms late, so M/N/L would take the start of the open
-   vowel. The vowel onset is found as the largest rise of pre-emphasised energy (10 ms either
-   side) in the part of the consonant's span just before the event; it moves only when the rise
-   is clear (>= 3 dB), else the event stands.
+   is not digital zero. A silence run that ends exactly at a phone's event is given to that
+   phone, and silence running on into a pause to the pause. (Klatt variants bypass the hooks;
+   there digital zeros are used instead.)
+2. *Vowels after a nasal or liquid.* espeak emits such a vowel's event only after the vowel's
+   first (transition) part. After a nasal (M N NG) that is 10-35 ms late at 175 wpm (more when
+   slower), so M/N would take the start of the open vowel, although the release is an abrupt
+   energy step in the waveform. The vowel onset is put at the largest rise of pre-emphasised
+   energy (10 ms either side) in the last part of the nasal's span before the event; it moves
+   only when the rise is clear (>= 3 dB), else the event stands. After L R W Y the transition is
+   a gradual glide with no such step (the same detector then lands inside the consonant), so
+   there espeak's event, the end of the transition, is kept: L/R/W/Y include the glide into
+   the vowel.
 
-What was checked (scripts run over the CMU ARCTIC prompts, ``shared/data/text/arctic_prompts.txt``):
-after (1), the closure silences before stops sit in the stops' spans (before it, most of them
-were in the preceding vowel); the M/P/B segments of "mama papa baby" and of the ARCTIC sentences
-have far lower energy than the vowels beside them; the nasal/liquid-to-vowel onsets moved
-back by the vowel's transition part, onto the energy step seen in the waveform. The tests in
-``tests/test_tts_espeak.py`` check the closed-lips energy property on every run.
+What was checked, over the 843 CMU ARCTIC prompts (``shared/data/text/arctic_prompts.txt``) in
+the eight accents plus en-us+f3 and en-gb+m3, and en-us at 120 and 300 wpm:
+
+* every phoneme maps, every track is contiguous from 0 to the end of the file;
+* samples from espeak's silence generator outside "sil": with the raw events 47-53 % lay in
+  vowels and 17-19 % in stops; after (1) 0.0 % lie in vowels, 74-84 % in stops and the rest
+  at the start of fricatives and nasals (word-initial gaps);
+* every M/B/P between two vowels (about 500 per voice) is quieter (RMS) than both vowels:
+  89-96 % with the raw events, 100 % after the corrections;
+* (2) moves M->vowel onsets back by a median 16 ms and N->vowel by 21 ms at 175 wpm (34/48 ms
+  at 100 wpm, 13/18 ms at 300); in energy plots ("no man knew any", "a mommy singing", at 100
+  and 175 wpm) the new boundaries sit on the energy step of the release. For L/W the same
+  detector moved onsets 36-55 ms, into the consonant's own rise, which is why it is not used
+  there.
+
+The tests in ``tests/test_tts_espeak.py`` check the closed-lips energy, the closure and the
+nasal-release properties on every run.
 
 Stress
 ------
@@ -72,7 +88,7 @@ import numpy as np
 
 __all__ = ["list_voices", "synthesize", "PHONES"]
 
-SAMPLE_RATE = 22050
+SAMPLE_RATE = 22050  # espeak-ng's native rate (espeak_Initialize returns it)
 
 # The phones synthesize() may return.
 PHONES = frozenset(
@@ -185,7 +201,8 @@ _TABLE_OVERRIDES: dict[str, dict[str, tuple[str, ...]]] = {
     "en": {},
     "en-us": _RHOTIC_US,
     "en-us-nyc": _NONRHOTIC_US,             # espeak's NYC is non-rhotic
-    "en-sc": {"3": ("AX",), "U": ("UH",)},  # Scottish: r is a separate phoneme after vowels
+    # Scottish: rhotic, but r is a separate phoneme after the vowel ("near" i@3 r)
+    "en-sc": {"3": ("AX",), "i@3": ("IH",), "U@": ("UH",)},
     "en-rp": {"aa": ("AA",), "U@": ("AO",), "e#": ("IH",)},  # ɑː "bath", ɔː "poor"
     "en-n": {"V": ("UH",)},                 # Lancaster: strut = ʊ
     "en-wm": {"V": ("UH",), "02": ("UH",), "aI": ("OY",), "aI2": ("OY",)},  # West Midlands
@@ -193,7 +210,9 @@ _TABLE_OVERRIDES: dict[str, dict[str, tuple[str, ...]]] = {
 }
 
 _PAUSES = frozenset(p for p, v in _BASE.items() if v == ("sil",))
-# espeak phoneme types that delay a following vowel's event (phLIQUID, phNASAL).
+# espeak nasals (phNASAL): a following vowel's event is late and its onset is re-found.
+_NASALS = frozenset("m n n. n^ N".split())
+# phLIQUID and phNASAL phonemes (these delay a following vowel's event).
 _NASAL_LIQUID = frozenset(
     "m n n. n^ N l l/ l/2 l/3 L L/ l^ l. r r/ r- R R2 R3 r. ** j w w2 ;".split())
 # Vowel-type phonemes (incl. syllabic consonants): everything that is not consonant or pause.
@@ -206,11 +225,14 @@ _STRESS_MARKS = "',%="
 # ---- the C API ------------------------------------------------------------------------------
 _AUDIO_OUTPUT_SYNCHRONOUS = 2
 _INITIALIZE_PHONEME_EVENTS = 0x0001
+_INITIALIZE_DONT_EXIT = 0x8000  # report missing espeak-ng-data instead of calling exit()
+_BUFFER_MS = 50  # audio per synth callback; espeak's event list holds 20 + 0.2/ms of them
 _EVENT_LIST_TERMINATED = 0
 _EVENT_PHONEME = 7
 _POS_CHARACTER = 1
 _CHARS_UTF8 = 1
 _RATE, _PITCH = 1, 3
+_MAX_RATE = 449  # espeak's own maximum is 450, where it switches to libsonic speed-up
 _EE_OK = 0
 _KIND_SILENCE, _KIND_VOICED, _KIND_UNVOICED = 0, 1, 2
 
@@ -300,8 +322,8 @@ class _Engine:
         lib.espeak_Info.argtypes = [ctypes.POINTER(ctypes.c_char_p)]
         lib.espeak_Info.restype = ctypes.c_char_p
 
-        rate = lib.espeak_Initialize(_AUDIO_OUTPUT_SYNCHRONOUS, 0, None,
-                                     _INITIALIZE_PHONEME_EVENTS)
+        rate = lib.espeak_Initialize(_AUDIO_OUTPUT_SYNCHRONOUS, _BUFFER_MS, None,
+                                     _INITIALIZE_PHONEME_EVENTS | _INITIALIZE_DONT_EXIT)
         if rate <= 0:
             raise RuntimeError("espeak_Initialize failed: espeak-ng-data not found or unreadable")
         self.sample_rate = rate
@@ -355,30 +377,29 @@ class _Engine:
         return 0
 
     # -- voices --
-    def _list_all(self) -> dict:
-        base: list[dict] = []
-        voices = self.lib.espeak_ListVoices(None)
+    def _list(self, language: bytes) -> list[dict]:
+        spec = _Voice()
+        lang = ctypes.create_string_buffer(language)
+        spec.languages = ctypes.cast(lang, ctypes.c_void_p)
+        voices = self.lib.espeak_ListVoices(ctypes.byref(spec))
+        out = []
         i = 0
         while voices[i]:
             v = voices[i].contents
-            base.append({"name": (v.name or b"").decode(), "identifier": (v.identifier or b"").decode(),
-                         "languages": _languages(v.languages)})
+            out.append({"name": (v.name or b"").decode(),
+                        "identifier": (v.identifier or b"").decode(),
+                        "languages": _languages(v.languages)})
             i += 1
-        spec = _Voice()
-        lang = ctypes.create_string_buffer(b"variant")
-        spec.languages = ctypes.cast(lang, ctypes.c_void_p)
-        variants: list[str] = []
-        voices = self.lib.espeak_ListVoices(ctypes.byref(spec))
-        i = 0
-        while voices[i]:
-            ident = (voices[i].contents.identifier or b"").decode()
-            if ident.startswith("!v/"):
-                variants.append(ident[3:])
-            i += 1
-        english = [v for v in base if not _is_mbrola(v)
-                   and any(code.lower().split("-")[0] == "en" for _, code in v["languages"])]
-        mbrola = [v for v in base if _is_mbrola(v)]
-        return {"english": english, "mbrola": mbrola, "variants": variants}
+        return out
+
+    def _list_all(self) -> dict:
+        # ListVoices(NULL) leaves out MBROLA voices; asking for language "en" gives them too.
+        en = [v for v in self._list(b"en") if not v["identifier"].startswith("!v/")
+              and any(code.lower().split("-")[0] == "en" for _, code in v["languages"])]
+        variants = [v["identifier"][3:] for v in self._list(b"variant")
+                    if v["identifier"].startswith("!v/")]
+        return {"english": [v for v in en if not _is_mbrola(v)],
+                "mbrola": [v for v in en if _is_mbrola(v)], "variants": variants}
 
     def voice_specs(self) -> list[str]:
         out = []
@@ -395,15 +416,19 @@ class _Engine:
             raise ValueError(f"voice must be a non-empty string, got {spec!r}")
         base, _, variant = spec.strip().partition("+")
         low = base.lower()
+        english_codes = {code.lower() for v in self._voices["english"]
+                         for _, code in v["languages"]}
         mb = [v for v in self._voices["mbrola"]
               if low in (v["identifier"].lower(), v["identifier"].lower().split("/")[-1],
-                         v["name"].lower())]
+                         v["name"].lower())
+              or (low not in english_codes and low in {c.lower() for _, c in v["languages"]})]
         if low.startswith(("mb-", "mb/")) or variant.lower().startswith("mb-") or mb:
             raise ValueError(f"voice {spec!r} is an MBROLA voice (mb-*): refused, the MBROLA "
                              "voices' licence forbids commercial use; use one of list_voices()")
         best = None
         for v in self._voices["english"]:
-            names = {v["identifier"].lower(), v["name"].lower(), v["name"].lower().replace(" ", "_")}
+            names = {v["identifier"].lower(), v["name"].lower(),
+                     v["name"].lower().replace(" ", "_")}
             for prio, code in v["languages"]:
                 if code.lower() == low and (best is None or prio < best[0]):
                     best = (prio, v)
@@ -489,7 +514,7 @@ def synthesize(text: str, out_wav: str | Path, voice: str = "en-us", rate_wpm: i
     """Speak ``text`` into ``out_wav`` (16-bit mono WAV, 22050 Hz) and return its phones.
 
     Returns ``[(start_s, end_s, phone)]`` from 0 to the file's duration, contiguous; phones are
-    ARPAbet (see ``PHONES``), pauses "sil". ``rate_wpm`` is 80-450, ``pitch`` 0-100 (50 normal).
+    ARPAbet (see ``PHONES``), pauses "sil". ``rate_wpm`` is 80-449, ``pitch`` 0-100 (50 normal).
     Raises ValueError for bad arguments (unknown or MBROLA voice, rate or pitch out of range)
     and RuntimeError if the library is missing or synthesis fails.
     """
@@ -507,8 +532,10 @@ def _synthesize_array(text: str, voice: str = "en-us", rate_wpm: int = 175, pitc
     """Like synthesize() but returns (int16 samples, phones, sample rate) and writes nothing."""
     if not isinstance(text, str) or not text.strip():
         raise ValueError("text must be a non-empty string")
-    if not 80 <= int(rate_wpm) <= 450:
-        raise ValueError(f"rate_wpm must be 80-450 (espeak's range), got {rate_wpm}")
+    if not 80 <= int(rate_wpm) <= _MAX_RATE:
+        raise ValueError(f"rate_wpm must be 80-{_MAX_RATE}, got {rate_wpm} (from 450 wpm espeak-ng "
+                         "time-stretches its output with libsonic and its event times no longer "
+                         "match the audio)")
     if not 0 <= int(pitch) <= 100:
         raise ValueError(f"pitch must be 0-100, got {pitch}")
     with _LOCK:
@@ -519,6 +546,9 @@ def _synthesize_array(text: str, voice: str = "en-us", rate_wpm: int = 175, pitc
         raise RuntimeError(f"espeak produced no audio for {text!r} (voice {voice!r})")
     if not events:
         raise RuntimeError(f"espeak reported no phoneme events for {text!r}")
+    if kinds.size > audio.size:  # the wavegen made more samples than came out: time-stretched
+        raise RuntimeError("espeak-ng time-stretched its output (libsonic); phone times would "
+                           f"not match the audio (voice {voice!r}, rate {rate_wpm})")
     phones = _phone_track(audio, rate, events, clauses, kinds, table, voice)
     return audio, phones, rate
 
@@ -551,7 +581,8 @@ def _stresses(events: list[tuple[int, str]], clauses: list[str]) -> list[bool | 
         pairs = zip(range(len(names)), range(len(names)))
     else:
         sm = difflib.SequenceMatcher(a=names, b=tnames, autojunk=False)
-        pairs = ((blk.a + k, blk.b + k) for blk in sm.get_matching_blocks() for k in range(blk.size))
+        pairs = ((blk.a + k, blk.b + k) for blk in sm.get_matching_blocks()
+                 for k in range(blk.size))
     for a, b in pairs:
         out[idx[a]] = tokens[b][1]
     return out
@@ -581,7 +612,8 @@ def _vowel_onset(pe_cum: np.ndarray, lo: int, hi: int, half: int) -> int | None:
     return int(t[k]) if rise[k] >= 3.0 else None
 
 
-def _phone_track(audio, rate, events, clauses, kinds, table, voice):
+def _phone_track(audio, rate, events, clauses, kinds, table, voice, correct=True):
+    """Events -> contiguous CMU phone track; ``correct=False`` keeps espeak's raw event times."""
     n = int(audio.size)
     stress = _stresses(events, clauses)
     # espeak events -> [start sample, name, stressed], in order, clipped to the audio.
@@ -590,35 +622,35 @@ def _phone_track(audio, rate, events, clauses, kinds, table, voice):
     if not ev or ev[0][0] > 0:
         ev.insert(0, [0, "_", None])
 
-    # (1) a silence run ending at a consonant's (or vowel's) event is that phone's pre-pause.
+    # (1) a silence run ending exactly at a phone's event is that phone's pre-pause (a stop's
+    # closure); a silence run that goes on into a pause belongs to the pause.
     sil = _silence_mask(audio, kinds)
-    run_start = np.zeros(n + 1, dtype=np.int64)  # run_start[k]: start of silence run ending at k
-    if n:
-        change = np.flatnonzero(np.diff(np.r_[0, sil.view(np.int8), 0]))
-        for a, b in zip(change[::2], change[1::2]):
-            run_start[b] = a
+    edges = np.flatnonzero(np.diff(np.r_[0, sil.view(np.int8), 0]))
+    run_a, run_b = edges[::2], edges[1::2]  # silence runs [a, b)
     min_gap = int(0.002 * rate)
-    for i in range(1, len(ev)):
+    for i in range(1, len(ev) if correct else 0):
         s, name = ev[i][0], ev[i][1]
         prev_s, prev = ev[i - 1][0], ev[i - 1][1]
-        # a silence run ending exactly at the event (silence going on past it is a pause)
-        if name in _PAUSES or prev in _PAUSES or not 0 < s < n or not sil[s - 1] or sil[s]:
+        if prev in _PAUSES or not 0 < s <= n:
             continue
-        r = int(run_start[s])
-        if s - r >= min_gap and r > prev_s:
-            ev[i][0] = r
+        j = int(np.searchsorted(run_a, s - 1, side="right")) - 1
+        if j < 0 or run_b[j] < s:  # sample s-1 is not silence
+            continue
+        a, b = int(run_a[j]), int(run_b[j])
+        if (name in _PAUSES or b == s) and s - a >= min_gap and a > prev_s:
+            ev[i][0] = a
 
-    # (2) a vowel after a nasal or liquid starts at the energy rise before its late event.
+    # (2) a vowel after a nasal starts at the energy rise before its late event.
     x = audio.astype(np.float64)
     pe = np.empty_like(x)
     pe[0] = x[0]
     pe[1:] = x[1:] - 0.9 * x[:-1]
     pe_cum = np.r_[0.0, np.cumsum(pe * pe)]
     half = int(0.010 * rate)
-    for i in range(1, len(ev)):
+    for i in range(1, len(ev) if correct else 0):
         s, name = ev[i][0], ev[i][1]
         prev_s, prev = ev[i - 1][0], ev[i - 1][1]
-        if name in _PAUSES or name in _CONSONANTS or prev not in _NASAL_LIQUID:
+        if name in _PAUSES or name in _CONSONANTS or prev not in _NASALS:
             continue
         lo = max(prev_s + (s - prev_s) // 4, s - int(0.1 * rate))
         t = _vowel_onset(pe_cum, lo, s, half)

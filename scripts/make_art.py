@@ -135,6 +135,23 @@ class Painter:
     def ring(self, pts: Pts, width: float, color, alpha: float = 1.0) -> None:
         self.fill(self.ring_mask(pts, width), color, alpha)
 
+    def outline_mask(self, mask: np.ndarray, width: float) -> np.ndarray:
+        """Coverage of an outline along the edge of an arbitrary mask (a union of shapes)."""
+        binary = (mask > 0.5).astype(np.uint8)
+        contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        m = np.zeros(self.buf.shape[:2], np.uint8)
+        for cnt in contours:
+            pts = cnt[:, 0, :].astype(np.float32)
+            if len(pts) > 8:
+                # Pixel-stepped contours wobble; a small circular smoothing makes them ink lines.
+                k = 2 * SS + 1
+                pad = np.concatenate([pts[-k:], pts, pts[:k]])
+                ker = np.ones(k, np.float32) / k
+                pts = np.stack([np.convolve(pad[:, 0], ker, "same"), np.convolve(pad[:, 1], ker, "same")], 1)[k:-k]
+            fixed = np.round((pts + 0.5) * (1 << SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(m, [fixed], True, 255, max(1, round(width * SS)), cv2.LINE_AA, shift=SHIFT)
+        return m.astype(np.float32) * (1 / 255)
+
     def fill(self, mask: np.ndarray, color, alpha: float = 1.0) -> None:
         """Paint ``color`` ((b, g, r) 0..1, or an (H, W, 3) array) over the canvas through ``mask``."""
         a = (mask * alpha)[..., None]
@@ -486,21 +503,30 @@ def _mochi_face(cx=MOCHI_HEAD[0], cy=MOCHI_HEAD[1]) -> Pts:
     return superellipse(cx, cy, 144, 134, 134, 2.3, 240, 2.7)
 
 
-def _mochi_bangs() -> Pts:
+def _lock(root, ctrl, tip, width: float) -> Pts:
+    """A lock of hair: a curved stroke tapering from ``width`` at the root to a point."""
+    spine = bezier(root, ctrl, tip, n=40)
+    u = np.linspace(0, 1, len(spine))
+    return stroke_outline(spine, width * (1 - u) ** 0.9 + 1.0)
+
+
+def _mochi_bangs_mask(p: Painter) -> np.ndarray:
     cx, cy = MOCHI_HEAD
-    top = superellipse(cx, cy + 4, 156, 160, 160, 2.2, 240)
-    top = top[top[:, 1] <= cy + 4]
-    top = top[np.argsort(top[:, 0])]  # left temple over the crown to the right temple
-    # The fringe's lower edge, right to left: pointed locks with rounded gaps between them.
-    edge = [(400, cy + 4), (404, 318), (382, 258), (370, 226), (352, 200), (330, 166), (308, 206),
-            (282, 156), (256, 200), (232, 154), (206, 196), (182, 164), (160, 204), (142, 228),
-            (128, 262), (108, 318), (112, cy + 4)]
-    low = [np.array(edge[0], float)]
-    for a, b in zip(edge[:-1], edge[1:]):
-        mid = ((a[0] + b[0]) / 2 + (b[1] - a[1]) * 0.12, (a[1] + b[1]) / 2 - abs(b[0] - a[0]) * 0.12)
-        low.append(bezier(a, mid, b, n=14)[1:])
-    low = np.concatenate([np.atleast_2d(l) for l in low])
-    return np.concatenate([top, low])
+    cap = superellipse(cx, cy + 4, 158, 162, 162, 2.2, 240)
+    # The cap reaches lower at the temples than mid-forehead, so no skin shows beside the locks.
+    xs = np.linspace(cx - 180, cx + 180, 60)
+    clip = np.concatenate([np.stack([xs, 176 + 0.0036 * (xs - cx) ** 2], 1), [[cx + 180, 0], [cx - 180, 0]]])
+    capm = p.mask(cap) * p.mask(clip)
+    locks = []
+    # (root x, root y, control dx, tip x, tip y, width): the fringe, centre locks short and
+    # parted, side locks long, each curling outwards.
+    for rx, ry, cdx, tx, ty, w in (
+            (cx - 8, 130, -12, cx - 24, 214, 64), (cx + 22, 130, 14, cx + 38, 208, 60),
+            (cx - 62, 136, -14, cx - 80, 218, 62), (cx + 76, 138, 16, cx + 94, 220, 60),
+            (cx - 110, 160, -12, cx - 124, 256, 56), (cx + 118, 160, 14, cx + 128, 260, 56),
+            (cx - 138, 210, -12, cx - 144, 336, 40), (cx + 140, 210, 14, cx + 148, 340, 40)):
+        locks.append(_lock((rx, ry), (rx + cdx, (ry + ty) / 2), (tx, ty), w))
+    return np.maximum(capm, p.mask(*locks))
 
 
 def build_mochi() -> Built:
@@ -511,18 +537,18 @@ def build_mochi() -> Built:
 
     # Back hair and buns.
     p = Painter(W, H)
-    for bx in (cx - 128, cx + 128):
-        bun = ellipse(bx, 106, 56, 54)
-        p.shape(bun, c["hair"], c["hair_ink"], ink_w)
-        p.fill(p.mask(ellipse(bx - 12, 90, 22, 14, -25)) * p.mask(bun), c["hair_light"], 0.7)
-        # A ribbon tie where the bun meets the head.
-        tie = ellipse(bx + (18 if bx < cx else -18), 146, 20, 11, 35 if bx < cx else -35)
-        p.shape(tie, c["blush"], c["ink"], 3.0)
-    back = superellipse(cx, cy + 8, 170, 172, 168, 2.3, 240)
-    bm = p.mask(back) * (1 - _y_below(p, 420))
-    p.fill(bm, c["hair_shade"])
-    p.fill(p.ring_mask(back, ink_w) * (1 - _y_below(p, 420)), c["hair_ink"])
-    p.fill(p.line_mask(np.array([[cx - 140, 419], [cx + 140, 419]]), ink_w) * p.mask(back), c["hair_ink"])
+    back = np.maximum(p.mask(superellipse(cx, cy + 4, 170, 170, 150, 2.3, 240)),
+                      p.mask(superellipse(cx, cy + 100, 176, 90, 96, 3.0, 200)))
+    back = back * (1 - _y_below(p, 440))
+    p.fill(back, c["hair_shade"])
+    p.fill(p.outline_mask(back, ink_w), c["hair_ink"])
+    for bx in (cx - 130, cx + 130):
+        bun = ellipse(bx, 108, 56, 54)
+        bm = p.mask(bun)
+        p.fill(bm, c["hair"])
+        p.fill(p.soften(p.mask(ellipse(bx, 140, 50, 26)), 6) * bm, c["hair_shade"], 0.6)
+        p.fill(p.mask(ellipse(bx - 14, 88, 20, 12, -25)) * bm, c["hair_light"], 0.8)
+        p.ring(bun, ink_w, c["hair_ink"])
     hair_back = p.image()
 
     # Body: a hoodie with the hood bunched behind the neck.
@@ -559,7 +585,7 @@ def build_mochi() -> Built:
     fm = p.mask(face)
     p.fill(fm, c["skin"])
     # Shadow the fringe casts on the forehead.
-    bangs_m = p.mask(_mochi_bangs())
+    bangs_m = _mochi_bangs_mask(p)
     p.fill(p.soften(_shift_mask(bangs_m, 0, 10), 1.5) * fm, c["skin_shade"])
     p.ring(face, ink_w, c["ink"])
     head = p.image()
@@ -605,7 +631,7 @@ def build_mochi() -> Built:
         p.line(bezier((ex + sign * 33, ey + 4), (ex + sign * 41, ey + 1), (ex + sign * 45, ey - 6), n=12),
                4.0, c["ink"], taper=0.6)
         for k in (0.25, 0.5, 0.75):
-            q = _bezier(np.array(lid[[0, 20, 40, 59]]), 60)[int(k * 59)]
+            q = lid[int(k * 59)]
             p.line(np.array([q, q + [sign * 2, 8]]), 2.4, c["ink"], taper=0.7)
 
     eyes_open, eyes_shut = Painter(W, H), Painter(W, H)
@@ -622,23 +648,31 @@ def build_mochi() -> Built:
 
     # Front hair: the fringe, with strand lines and an anime shine band.
     p = Painter(W, H)
-    bangs = _mochi_bangs()
-    hm = p.mask(bangs)
-    p.fill(hm, p.gradient(100, 320, c["hair"], c["hair_shade"]))
-    shine = []
-    for k, x in enumerate(np.linspace(cx - 110, cx + 110, 9)):
-        yb = 118 + 0.0012 * (x - cx) ** 2 * 1.0
-        shine.append(ellipse(x, yb, 11, 7 + 3 * (k % 2), 10 * (x - cx) / 110))
-    p.fill(p.mask(*shine) * hm, c["hair_light"], 0.85)
-    for x0, x1, yb in ((cx - 30, cx - 20, 172), (cx + 40, cx + 52, 176), (cx - 96, cx - 108, 226),
-                       (cx + 100, cx + 112, 232)):
-        p.line(bezier((x0 + (x0 - cx) * 0.3, 96), (x0, 140), (x1, yb), n=24), 2.6, c["hair_ink"], taper=0.9, alpha=0.55)
-    p.ring(bangs, ink_w, c["hair_ink"])
+    hm = _mochi_bangs_mask(p)
+    p.fill(hm, p.gradient(90, 300, c["hair"], c["hair_shade"]))
+    # Shine: a band around the crown whose lower edge breaks into downward points.
+    ang = np.linspace(np.radians(208), np.radians(332), 80)
+    up = np.stack([cx + 146 * np.cos(ang), cy + 14 + 146 * np.sin(ang)], 1)
+    za = np.linspace(np.radians(332), np.radians(208), 23)
+    zr = np.where(np.arange(len(za)) % 2 == 0, 130, 114)
+    zig = np.stack([cx + zr * np.cos(za), cy + 14 + zr * np.sin(za)], 1)
+    p.fill(p.mask(np.concatenate([up, zig])) * hm, c["hair_light"], 0.75)
+    for x0, y0, dx, y1 in ((cx - 40, 100, -6, 176), (cx + 46, 104, 8, 178), (cx - 100, 130, -8, 220),
+                           (cx + 104, 132, 10, 226), (cx - 140, 210, -4, 300), (cx + 142, 214, 4, 306)):
+        p.line(bezier((x0, y0), (x0 + dx, (y0 + y1) / 2), (x0 + 2 * dx, y1), n=24), 2.4, c["hair_ink"],
+               taper=0.9, alpha=0.5)
+    p.fill(p.outline_mask(hm, ink_w), c["hair_ink"])
+    for sign in (-1, 1):
+        # A ribbon tie where each bun meets the head.
+        tx, ty = cx + sign * 104, 116
+        for k in (-1, 1):
+            p.shape(ellipse(tx + k * 14, ty + 2, 15, 9, k * 28), c["blush"], c["ink"], 3.0)
+        p.shape(ellipse(tx, ty + 1, 7, 7), c["blush"], c["ink"], 3.0)
     hair_front = p.image()
 
     style = MouthStyle(ink=c["ink"], inside_top=rgb("#5a1f33"), inside_bottom=rgb("#93354a"),
                        teeth=c["white"], teeth_shade=rgb("#e8dcec"), tongue=rgb("#ff8ca0"),
-                       tongue_shade=rgb("#e2607c"), ink_width=3.4, scale=0.92)
+                       tongue_shade=rgb("#e2607c"), ink_width=3.4, scale=0.96)
     return Built(
         name="mochi", display_name="Mochi",
         description="Round-faced chibi with lavender buns and a mint hoodie; inked outlines, soft shading.",
@@ -646,7 +680,7 @@ def build_mochi() -> Built:
         layers=[("hair_back", hair_back, None), ("body", body_img, None), ("head", head, None),
                 ("blush", blush, None), ("nose", nose, None), ("mouth", None, None),
                 ("eyes", eyes_img, eyes_closed), ("brows", brows, None), ("hair_front", hair_front, None)],
-        mouth_style=style, mouth_anchor=(cx, 330), blink=dict(interval_ms=3800, jitter_ms=2200, duration_ms=140))
+        mouth_style=style, mouth_anchor=(cx, 323), blink=dict(interval_ms=3800, jitter_ms=2200, duration_ms=140))
 
 
 def preview(b: Built, viseme="Ah", eyes_closed=False) -> np.ndarray:
@@ -661,3 +695,247 @@ def preview(b: Built, viseme="Ah", eyes_closed=False) -> np.ndarray:
         else:
             over(canvas, premultiply(closed if eyes_closed and closed is not None else img), 0, 0)
     return unpremultiply(canvas)
+
+
+# Nova: flat vector, no outlines, geometric shapes and hard-edged shadows; headset streamer.
+
+NOVA = dict(
+    skin="#8d5a3c", skin_shade="#754529", skin_light="#a46c4b", cheek="#b5604f",
+    hair="#232a4e", hair_light="#37437c", brow="#1c2140",
+    eye_white="#fff8f0", iris="#1d1b2c", iris_ring="#5b3b2a",
+    phones="#ff6b5b", phones_dark="#2b2d42", phones_shade="#e24f42", cushion="#3b3e58",
+    hoodie="#f4b942", hoodie_shade="#d99a2b", hoodie_dark="#b97e1f", string="#fff3d9", tee="#2b2d42",
+)
+NOVA_HEAD = (256, 226)
+
+
+def build_nova() -> Built:
+    c = {k: rgb(v) for k, v in NOVA.items()}
+    W = H = 512
+    cx, cy = NOVA_HEAD
+    face = superellipse(cx, cy, 112, 128, 140, 2.2, 240, 3.0)
+
+    # Back hair: a blunt bob, longer at the front.
+    p = Painter(W, H)
+    bob = superellipse(cx, cy - 6, 140, 146, 150, 2.5, 240, 2.8)
+    cut = np.array([[cx - 200, 0], [cx + 200, 0], [cx + 200, 338], [cx, 322], [cx - 200, 338]], float)
+    p.fill(p.mask(bob) * p.mask(cut), c["hair"])
+    hair_back = p.image()
+
+    # Body: hoodie, hood folded behind the neck, a dark tee in the neckline.
+    p = Painter(W, H)
+    body = path(bezier((70, 530), (72, 430), (120, 398), (256, 392)),
+                bezier((256, 392), (392, 398), (440, 430), (442, 530)))
+    bm = p.mask(body)
+    p.fill(bm, c["hoodie"])
+    # Flat shading: one hard-edged shadow shape down the right side.
+    p.fill(p.mask(path(bezier((330, 398), (420, 420), (446, 470), (446, 530)),
+                       np.array([[300, 530], [300, 398]], float))) * bm, c["hoodie_shade"])
+    hood = superellipse(cx, 398, 104, 26, 34, 2.4, 160)
+    p.fill(p.mask(hood), c["hoodie_dark"])
+    neck = np.array([[cx - 34, 320], [cx + 34, 320], [cx + 36, 404], [cx - 36, 404]], float)
+    p.fill(p.mask(superellipse(cx, 408, 46, 20, 26, 2.2)), c["tee"])
+    p.fill(p.mask(neck), c["skin"])
+    p.fill(p.mask(neck) * p.mask(offset_y(face, lambda x: 16 + 0 * x)), c["skin_shade"])
+    p.fill(p.mask(neck) * p.mask(np.array([[cx + 8, 320], [cx + 34, 320], [cx + 36, 404], [cx + 14, 404]], float)),
+           c["skin_shade"])
+    for sign in (-1, 1):
+        s0 = (cx + sign * 30, 418)
+        string = bezier(s0, (cx + sign * 34, 450), (cx + sign * 28, 480), n=20)
+        p.line(string, 5.0, c["string"])
+        p.fill(p.mask(superellipse(cx + sign * 28, 488, 5.5, 8, 8, 4.0, 40)), c["phones_dark"])
+    body_img = p.image()
+
+    # Head: face, ears (mostly under the headphone cups), jaw shadow.
+    p = Painter(W, H)
+    for sign in (-1, 1):
+        p.fill(p.mask(ellipse(cx + sign * 110, 258, 18, 24)), c["skin_shade"])
+    fm = p.mask(face)
+    p.fill(fm, c["skin"])
+    # Flat style's one light plane: the forehead catches light under the fringe.
+    p.fill(p.mask(superellipse(cx - 40, 208, 52, 22, 14, 2.4)) * fm, c["skin_light"], 0.6)
+    head = p.image()
+
+    p = Painter(W, H)
+    for sign in (-1, 1):
+        p.fill(p.mask(ellipse(cx + sign * 70, 312, 20, 11)), c["cheek"], 0.45)
+    cheeks = p.image()
+
+    p = Painter(W, H)
+    nose = path(bezier((cx - 1, 268), (cx - 3, 282), (cx - 13, 292), (cx - 10, 297)),
+                bezier((cx - 10, 297), (cx, 302), (cx + 12, 299), (cx + 13, 293)),
+                np.array([[cx + 13, 293], [cx - 1, 268]], float))
+    p.fill(p.mask(nose), c["skin_shade"])
+    p.fill(p.mask(ellipse(cx - 5, 295, 3.0, 2.0)), c["hair"], 0.55)
+    p.fill(p.mask(ellipse(cx + 8, 295, 3.0, 2.0)), c["hair"], 0.55)
+    nose_img = p.image()
+
+    # Eyes: almond whites, big dark irises with one hard highlight.
+    def eye(p: Painter, ex, ey, sign):
+        almond = path(bezier((ex - 24, ey + 2), (ex - 14, ey - 16), (ex + 14, ey - 16), (ex + 24, ey + 0)),
+                      bezier((ex + 24, ey + 0), (ex + 12, ey + 14), (ex - 12, ey + 14), (ex - 24, ey + 2)))
+        if sign > 0:
+            almond = almond.copy()
+        am = p.mask(almond)
+        p.fill(am, c["eye_white"])
+        im = p.mask(ellipse(ex + sign * 2, ey, 13, 14)) * am
+        p.fill(im, c["iris_ring"])
+        p.fill(p.mask(ellipse(ex + sign * 2, ey, 9.5, 10.5)) * am, c["iris"])
+        p.fill(p.mask(ellipse(ex + sign * 2 - 4, ey - 4, 3.6, 3.6)), c["eye_white"])
+        lid = bezier((ex - 26, ey + 3), (ex - 14, ey - 18), (ex + 14, ey - 18), (ex + 27, ey + 0), n=50)
+        p.line(lid, 4.0, c["brow"], taper=0.4)
+        p.line(bezier((ex + sign * 24, ey - 1), (ex + sign * 30, ey - 4), (ex + sign * 33, ey - 10), n=10),
+               3.6, c["brow"], taper=0.5)
+
+    def shut(p: Painter, ex, ey, sign):
+        lid = bezier((ex - 25, ey + 1), (ex - 12, ey + 12), (ex + 12, ey + 12), (ex + 26, ey + 0), n=50)
+        p.line(lid, 4.6, c["brow"], taper=0.4)
+        p.line(bezier((ex + sign * 24, ey + 1), (ex + sign * 30, ey - 2), (ex + sign * 33, ey - 8), n=10),
+               3.6, c["brow"], taper=0.5)
+
+    eo, es = Painter(W, H), Painter(W, H)
+    for sign, ex in ((-1, cx - 50), (1, cx + 50)):
+        eye(eo, ex, 256, sign)
+        shut(es, ex, 256, sign)
+    eyes_img, eyes_closed = eo.image(), es.image()
+
+    p = Painter(W, H)
+    for sign in (-1, 1):
+        brow = bezier((cx + sign * 26, 224), (cx + sign * 48, 212), (cx + sign * 74, 218), n=24)
+        p.line(brow, np.linspace(9, 5, 24), c["brow"])
+    brows = p.image()
+
+    # Front hair: a side-swept fringe with a flat highlight band.
+    p = Painter(W, H)
+    top = superellipse(cx, cy - 4, 122, 140, 140, 2.4, 240)
+    top = top[top[:, 1] <= cy]
+    top = top[np.argsort(top[:, 0])]
+    fringe_edge = path(bezier((cx + 122, cy), (cx + 112, 180), (cx + 70, 150), (cx + 10, 170)),
+                       bezier((cx + 10, 170), (cx - 50, 188), (cx - 100, 196), (cx - 112, 250)),
+                       np.array([[cx - 112, 250], [cx - 122, cy]], float))
+    fringe = np.concatenate([top, fringe_edge])
+    hm = p.mask(fringe)
+    p.fill(hm, c["hair"])
+    band = path(bezier((cx - 96, 140), (cx - 40, 100), (cx + 40, 100), (cx + 96, 132)),
+                bezier((cx + 96, 132), (cx + 40, 118), (cx - 40, 120), (cx - 96, 156)))
+    p.fill(p.mask(band) * hm, c["hair_light"])
+    p.fill(p.mask(np.array([[cx - 40, 176], [cx - 6, 166], [cx - 70, 200], [cx - 96, 210]], float)) * hm,
+           c["hair_light"])
+    hair_front = p.image()
+
+    # Headset: band over the head, cups over the ears, a boom mic towards the mouth.
+    p = Painter(W, H)
+    ang = np.linspace(np.radians(192), np.radians(348), 80)
+    arc = np.stack([cx + 142 * np.cos(ang), cy + 20 + 150 * np.sin(ang)], 1)
+    p.line(arc, 16, c["phones_dark"])
+    p.line(arc[6:-6], 6, c["phones"])
+    for sign in (-1, 1):
+        x = cx + sign * 128
+        p.fill(p.mask(superellipse(x + sign * 4, 256, 24, 46, 46, 3.2)), c["phones_dark"])
+        p.fill(p.mask(superellipse(x + sign * 12, 256, 20, 40, 40, 3.2)), c["phones"])
+        p.fill(p.mask(superellipse(x + sign * 20, 256, 10, 28, 28, 3.2)), c["phones_shade"])
+    boom = bezier((cx - 136, 290), (cx - 122, 342), (cx - 90, 350), (cx - 60, 344), n=40)
+    p.line(boom, 7, c["phones_dark"])
+    p.fill(p.mask(superellipse(cx - 54, 343, 12, 9, 9, 2.6)), c["phones_dark"])
+    p.fill(p.mask(superellipse(cx - 52, 343, 7, 5, 5, 2.6)), c["phones"])
+    headset = p.image()
+
+    style = MouthStyle(ink=rgb("#3a1518"), inside_top=rgb("#2e0f14"), inside_bottom=rgb("#5a1f26"),
+                       teeth=rgb("#fff8f0"), teeth_shade=rgb("#e8d9cc"), tongue=rgb("#d9616b"),
+                       tongue_shade=rgb("#b84955"), lips=rgb("#6e3630"), lip_light=rgb("#8a4a42"),
+                       lip_dark=rgb("#552522"), scale=0.9)
+    return Built(
+        name="nova", display_name="Nova",
+        description="Flat vector streamer with a blunt bob and a boom-mic headset; no outlines, hard shadows.",
+        size=(W, H),
+        layers=[("hair_back", hair_back, None), ("body", body_img, None), ("head", head, None),
+                ("cheeks", cheeks, None), ("nose", nose_img, None), ("mouth", None, None),
+                ("eyes", eyes_img, eyes_closed), ("brows", brows, None), ("hair_front", hair_front, None),
+                ("headset", headset, None)],
+        mouth_style=style, mouth_anchor=(cx, 324), blink=dict(interval_ms=4200, jitter_ms=2400, duration_ms=130))
+
+
+# --- writing ------------------------------------------------------------------------------
+
+def _file_name(viseme: str) -> str:
+    return viseme.lower().replace("-", "_") + ".png"
+
+
+def write_character(b: Built, out_dir: Path) -> Path:
+    """Write layers, mouths, character.toml and sheet.png for ``b`` into ``out_dir``."""
+    from live2d_sync.character import load_character
+    from live2d_sync.plot import contact_sheet
+    from live2d_sync.visemes import CANONICAL
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for old in list(out_dir.glob("layers/*.png")) + list(out_dir.glob("mouths/*.png")):
+        old.unlink()  # a renamed layer must not leave its old file behind
+    lines = [
+        "# Drawn by scripts/make_art.py; edit that script rather than the PNGs.",
+        f'name = "{b.name}"',
+        f'display_name = "{b.display_name}"',
+        f'description = "{b.description}"',
+        'author = "live2d-sync"',
+        'license = "CC0-1.0"',
+        "",
+        "[canvas]",
+        f"width = {b.size[0]}",
+        f"height = {b.size[1]}",
+        "",
+        "[mouth]",
+        "# Canvas pixel the centre of every mouth sprite sits on.",
+        f"anchor = [{b.mouth_anchor[0]}, {b.mouth_anchor[1]}]",
+        "",
+        "[blink]",
+        *(f"{k} = {v}" for k, v in b.blink.items()),
+        "",
+        "# Back to front.",
+    ]
+    for name, img, closed in b.layers:
+        lines.append("[[layers]]")
+        lines.append(f'name = "{name}"')
+        if img is None:
+            lines += ["mouth = true", ""]
+            continue
+        # Crop open and closed images to the same box so the blink swaps in place.
+        union = img.copy()
+        if closed is not None:
+            union[..., 3] = np.maximum(img[..., 3], closed[..., 3])
+        box, (x, y) = crop(union)
+        bh, bw = box.shape[:2]
+        write_png(out_dir / "layers" / f"{name}.png", img[y:y + bh, x:x + bw])
+        lines.append(f'file = "layers/{name}.png"')
+        if closed is not None:
+            write_png(out_dir / "layers" / f"{name}_closed.png", closed[y:y + bh, x:x + bw])
+            lines.append(f'closed_file = "layers/{name}_closed.png"')
+        lines += [f"offset = [{x}, {y}]", ""]
+    lines.append("[mouths]")
+    for v in CANONICAL:
+        write_png(out_dir / "mouths" / _file_name(v), draw_mouth(b.mouth_style, v))
+        key = f'"{v}"' if "-" in v else v
+        lines.append(f'{key} = "mouths/{_file_name(v)}"')
+    (out_dir / "character.toml").write_text("\n".join(lines) + "\n")
+    contact_sheet(load_character(out_dir), out_dir / "sheet.png")
+    return out_dir
+
+
+BUILDERS = {"mochi": build_mochi, "nova": build_nova}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*",
+                    help=f"characters to draw (default all: {', '.join(BUILDERS)})")
+    ap.add_argument("-o", "--out", default=str(ROOT / "art"), help="art folder (default: the repo's art/)")
+    args = ap.parse_args(argv)
+    for n in args.names or list(BUILDERS):
+        if n not in BUILDERS:
+            ap.error(f"unknown character {n!r} (choose from {', '.join(BUILDERS)})")
+        d = write_character(BUILDERS[n](), Path(args.out) / n)
+        size_kb = sum(f.stat().st_size for f in d.rglob("*.png")) / 1024
+        print(f"wrote {d} ({size_kb:.0f} KB of PNG)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,6 +13,7 @@ import os
 import re
 import time
 import weakref
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +27,7 @@ from .engine import EngineWorker, new_stream
 from .protocol import (
     CLOSE_GOING_AWAY, CLOSE_NORMAL, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
-    split_samples, validate_character, validate_room, viseme_message,
+    validate_character, validate_room, viseme_message,
 )
 from .stage import CharacterArt, Stage, Viewer
 
@@ -80,6 +81,7 @@ class Server:
         self.arts: dict[str, CharacterArt] = {}
         self._art_locks: dict[str, asyncio.Lock] = {}
         self.stages: dict[tuple[str, str], Stage] = {}
+        self._warming: set[asyncio.Task] = set()
         self.sockets: weakref.WeakSet = weakref.WeakSet()
         self.connections = 0
         self.lookahead_ms: float | None = None
@@ -105,6 +107,9 @@ class Server:
                 loop = asyncio.get_running_loop()
                 compositor = await loop.run_in_executor(self.render_executor, _load_compositor, name)
                 art = self.arts[name] = CharacterArt(name, compositor, self.render_executor)
+                from live2d_sync.visemes import CANONICAL
+                self._warming.add(loop.create_task(art.warm(CANONICAL)))
+                self._warming = {t for t in self._warming if not t.done()}
         return art
 
     def list_characters(self) -> list[str]:
@@ -232,22 +237,62 @@ async def handle_stream(request: web.Request) -> web.WebSocketResponse:
 
 
 class _Publisher:
+    """One publisher connection: hello, audio into the engine worker, events out."""
+
+    # Events the publisher has not read yet; past this it is not reading at all and is closed
+    # (about seven minutes of frames at 24 fps).
+    MAX_UNSENT = 10_000
+    # Audio queued for the engine beyond this makes the reader wait (a faster-than-real-time
+    # sender is slowed to the engine's pace instead of filling memory).
+    MAX_QUEUED_MS = 2000.0
+
     def __init__(self, srv: Server, ws: web.WebSocketResponse):
         self.srv = srv
         self.ws = ws
         self.room = None
         self.stream = None
+        self.job = None
         self.hello: Hello | None = None
         self.decoder: PcmDecoder | None = None
         self.governor: RateGovernor | None = None
         self.frames = 0
+        self.out: deque[str] = deque()
+        self.out_wake = asyncio.Event()
+        self.failed: ProtocolError | None = None
 
-    async def _emit(self, msg: dict[str, Any]) -> None:
+    def _emit(self, msg: dict[str, Any]) -> None:
         text = dumps(msg)
         self.room.broadcast(text, msg)
-        await self.ws.send_str(text)
+        if self.failed is not None:
+            return
+        if len(self.out) >= self.MAX_UNSENT:
+            self._fail_soon(ProtocolError("too_large", f"{self.MAX_UNSENT} events are waiting to be read: "
+                                          "the client must read what the server sends"))
+            return
+        self.out.append(text)
+        self.out_wake.set()
+
+    def _fail_soon(self, err: ProtocolError) -> None:
+        if self.failed is None:
+            self.failed = err
+            self.out.clear()
+            asyncio.get_running_loop().create_task(_fail(self.ws, err))
+
+    async def _sender(self) -> None:
+        while True:
+            await self.out_wake.wait()
+            self.out_wake.clear()
+            while self.out:
+                await self.ws.send_str(self.out.popleft())
 
     async def run(self) -> None:
+        sender = asyncio.get_running_loop().create_task(self._sender())
+        try:
+            await self._read()
+        finally:
+            sender.cancel()
+
+    async def _read(self) -> None:
         limits = self.srv.limits
         while True:
             timeout = limits.hello_timeout_s if self.stream is None else None
@@ -256,6 +301,8 @@ class _Publisher:
             except asyncio.TimeoutError:
                 raise ProtocolError("hello_timeout", f"no hello within {limits.hello_timeout_s:g} s") from None
             if msg.type in (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED, WSMsgType.ERROR):
+                return
+            if self.failed is not None:
                 return
             if self.stream is None:
                 if msg.type == WSMsgType.BINARY:
@@ -276,6 +323,7 @@ class _Publisher:
             which = next((c for k, c in code.items() if k in str(e).lower()), "bad_hello")
             raise ProtocolError(which, f"the engine refused the hello: {e}") from None
         self.stream, self.hello = stream, hello
+        self.job = self.srv.worker.job(stream, self._on_frames, hello.sample_rate)
         self.decoder = PcmDecoder(hello)
         limits = self.srv.limits
         self.governor = RateGovernor(hello.sample_rate, limits.max_speed, limits.burst_ms, time.monotonic())
@@ -284,7 +332,7 @@ class _Publisher:
         from live2d_sync.visemes import MOUTH_SETS as SETS
         ready = ready_message(hello, stream.lookahead_ms, SETS[hello.mouth_set], self.room.name)
         self.room.ready = ready
-        await self._emit(ready)
+        self._emit(ready)
 
     async def _audio(self, data: bytes) -> None:
         limits = self.srv.limits
@@ -295,30 +343,38 @@ class _Publisher:
         wait_s = self.governor.wait_s(self.decoder.samples, time.monotonic())
         if wait_s > 0:
             await asyncio.sleep(wait_s)
-        step = max(1, int(self.hello.sample_rate * limits.max_push_ms / 1000))
-        for piece in split_samples(x, step):
-            frames = await self.srv.worker.push(self.stream, piece)
-            await self._frames(frames)
+        self.srv.worker.feed(self.job, x)
+        if self.job.pending_samples > self.hello.sample_rate * self.MAX_QUEUED_MS / 1000:
+            await self.job.drained.wait()
 
-    async def _frames(self, frames) -> None:
+    def _on_frames(self, frames) -> None:
+        # On the event loop, in stream order, right after the engine round that made them.
+        if isinstance(frames, BaseException):
+            log.error("engine failed on a stream: %r", frames)
+            self._fail_soon(ProtocolError("internal_error", f"the engine failed on this stream: "
+                                          f"{type(frames).__name__}: {frames}"))
+            return
         for f in frames:
-            await self._emit(viseme_message(f))
+            self._emit(viseme_message(f))
         self.frames += len(frames)
         self.srv.counters["frames"] += len(frames)
 
     async def _end(self) -> None:
-        await self._frames(await self.srv.worker.flush(self.stream))
+        await self.srv.worker.flush(self.job)
         duration_ms = 1000.0 * self.decoder.samples / self.hello.sample_rate
         msg = end_message(self.frames, duration_ms)
         if self.decoder.pending_bytes:
             msg["dropped_bytes"] = self.decoder.pending_bytes
-        self.stream = None
+        self.srv.worker.close_job(self.job)
+        self.stream = self.job = None
         self.room.ready = None
-        await self._emit(msg)
+        self._emit(msg)
 
     def leave(self) -> None:
         if self.room is None:
             return
+        if self.job is not None:
+            self.srv.worker.close_job(self.job)
         if self.stream is not None:
             # Watchers (an OBS page) learn that the stream is over and rest the mouth.
             duration_ms = 1000.0 * self.decoder.samples / self.hello.sample_rate
@@ -589,7 +645,9 @@ def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str):
         tmp.write(data)
         tmp.flush()
         try:
-            return track_file(tmp.name, fps=fps_arg, mouth_set=mouth_set)
+            track = track_file(tmp.name, fps=fps_arg, mouth_set=mouth_set)
+            track.sound_file = ""  # the temporary name means nothing to the client
+            return track
         except AudioError as e:
             raise AudioError(str(e).replace(tmp.name, "upload")) from None
 
@@ -674,6 +732,8 @@ async def _on_cleanup(app: web.Application) -> None:
     srv = app[SERVER]
     for stage in list(srv.stages.values()):
         await stage.close()
+    for t in srv._warming:
+        t.cancel()
     await srv.worker.close()
     srv.render_executor.shutdown(wait=False, cancel_futures=True)
     srv.export_executor.shutdown(wait=False, cancel_futures=True)

@@ -31,6 +31,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-rooms", type=int, default=None, help="rooms open at once")
     p.add_argument("--max-connections", type=int, default=None, help="websockets open at once")
     p.add_argument("--max-watchers", type=int, default=None, help="watchers and OBS viewers per room")
+    p.add_argument("--max-speed", type=float, default=None, metavar="X",
+                   help="how many times real time a publisher may stream after a 5 s burst (default 8)")
     p.add_argument("-v", "--verbose", action="store_true", help="log each connection's errors")
     p.set_defaults(func=serve_command)
 
@@ -65,7 +67,8 @@ def serve_command(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     limits = Limits()
     overrides = {k: v for k, v in (("max_rooms", args.max_rooms), ("max_connections", args.max_connections),
-                                   ("max_watchers_per_room", args.max_watchers)) if v is not None}
+                                   ("max_watchers_per_room", args.max_watchers), ("max_speed", args.max_speed))
+                 if v is not None}
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),

@@ -105,9 +105,6 @@ class Limits:
     max_speed: float = 8.0
     burst_ms: float = 5000.0
     max_upload_bytes: int = 64 * 1024 * 1024
-    # The engine sees at most this much audio per call, so one large message is processed in
-    # slices, interleaved fairly with other streams' calls.
-    max_push_ms: float = 100.0
 
     @property
     def hard_message_bytes(self) -> int:
@@ -291,13 +288,6 @@ class RateGovernor:
         audio_ms = 1000.0 * samples_so_far / self.sample_rate
         allowed_ms = self.burst_ms + self.max_speed * 1000.0 * (now_s - self.start_s)
         return max(0.0, (audio_ms - allowed_ms) / (1000.0 * self.max_speed))
-
-
-def split_samples(x: np.ndarray, max_len: int) -> list[np.ndarray]:
-    """Slices of at most max_len samples (at least one slice, possibly empty)."""
-    if len(x) <= max_len:
-        return [x]
-    return [x[i:i + max_len] for i in range(0, len(x), max_len)]
 
 
 # --- messages the server sends --------------------------------------------------------------

@@ -51,6 +51,17 @@ class CharacterArt:
     def eyes_closed_at(self, t_ms: float) -> bool:
         return bool(self.compositor.eyes_closed_at(t_ms))
 
+    async def warm(self, visemes: tuple[str, ...], mouth_set: str = "canonical") -> None:
+        """Composite every state of a mouth set ahead of the first stream, so its first frames
+        do not wait for OpenCV (each state is still encoded once)."""
+        for v in visemes:
+            for closed in (False, True):
+                try:
+                    key = self.state(v, closed, mouth_set)
+                    await self.sprite(key, v, closed, mouth_set)
+                except Exception:
+                    pass  # a state this character cannot draw is reported when it is needed
+
     def state(self, viseme: str, eyes_closed: bool, mouth_set: str) -> Any:
         return self.compositor.state(viseme, eyes_closed, mouth_set)
 

@@ -8,7 +8,7 @@ import pytest
 
 from server.protocol import (
     ERRORS, EventQueue, Hello, Hub, Limits, PcmDecoder, ProtocolError, RateGovernor, dumps, parse_control,
-    parse_hello, split_samples, validate_character, validate_room, viseme_message,
+    parse_hello, validate_character, validate_room, viseme_message,
 )
 
 
@@ -161,13 +161,6 @@ def test_rate_governor():
     assert g.wait_s(1000, 0.0) == 0.0          # within the burst
     assert g.wait_s(500, 0.5) == 0.0           # real time
     assert g.wait_s(3000, 0.0) == pytest.approx(1.0)  # 2 s beyond the burst at 2x
-
-
-def test_split_samples():
-    """Long pushes are sliced; short ones pass whole."""
-    x = np.arange(10, dtype=np.float32)
-    assert [len(p) for p in split_samples(x, 4)] == [4, 4, 2]
-    assert len(split_samples(x[:0], 4)) == 1
 
 
 class Sub:

@@ -1,0 +1,83 @@
+"""Offline export speed: the whole `live2d-sync export` process on 10 minutes of speech.
+
+Builds a 10-minute WAV from the real recordings (repeated), runs the export command in a
+child process and reports its CPU time (user + system, so thread pools count too) against
+the audio's length, for each format; then a per-stage split measured in-process.
+
+    python benchmarks/bench_export.py [--minutes 10] [--real-dev ../shared/data/real_dev]
+"""
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+
+HERE = Path(__file__).resolve().parent
+
+
+def speech(real_dev: Path, minutes: float) -> np.ndarray:
+    clips = [sf.read(p, dtype="float32")[0] for p in sorted(real_dev.glob("*.wav"))]
+    one = np.concatenate(clips)
+    reps = int(np.ceil(minutes * 60 * 16000 / len(one)))
+    return np.tile(one, reps)[: int(minutes * 60 * 16000)]
+
+
+def child_cpu(cmd) -> tuple[float, float]:
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.time()
+    subprocess.run(cmd, check=True, capture_output=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), time.time() - t
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10)
+    ap.add_argument("--real-dev", default=str(HERE.parents[1] / "shared" / "data" / "real_dev"))
+    ap.add_argument("--repeat", type=int, default=3)
+    a = ap.parse_args()
+    audio = speech(Path(a.real_dev), a.minutes)
+    seconds = len(audio) / 16000
+    with tempfile.TemporaryDirectory() as tmp:
+        wav = Path(tmp) / "speech.wav"
+        sf.write(wav, audio, 16000, subtype="PCM_16")
+        # Start-up (imports, model load) is part of a user's run but not of the per-audio rate.
+        base = [sys.executable, "-c", "import live2d_sync.cli as c; import live2d_sync.lipsync, live2d_sync.export;"
+                "from live2d_sync.model import load_model; load_model()"]
+        startup = min(child_cpu(base)[0] for _ in range(a.repeat))
+        print(f"audio: {seconds / 60:.1f} min of speech; process start-up (imports + model load): "
+              f"{startup:.2f} s CPU\n")
+        print("| format | CPU s (whole process) | x real time | CPU s without start-up | x real time |")
+        print("|---|---|---|---|---|")
+        for fmt in ("json", "frames"):
+            out = Path(tmp) / f"out.{fmt}"
+            cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q"]
+            cpu = min(child_cpu(cmd)[0] for _ in range(a.repeat))
+            print(f"| {fmt} | {cpu:.2f} | {seconds / cpu:.0f} | {cpu - startup:.2f} | {seconds / (cpu - startup):.0f} |")
+
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        from live2d_sync.audio import load_audio
+        from live2d_sync.export import write_track
+        from live2d_sync.features import compute_features
+        from live2d_sync.lipsync import track_file
+        from live2d_sync.model import load_model
+
+        m = load_model()
+        t = time.process_time(); x = load_audio(wav); t_dec = time.process_time() - t
+        t = time.process_time(); f = compute_features(x, m.info.features); t_feat = time.process_time() - t
+        t = time.process_time(); m.run(f[None], m.initial_state()); t_lstm = time.process_time() - t
+        t = time.process_time(); tr = track_file(wav); t_all = time.process_time() - t
+        t = time.process_time(); write_track(tr, Path(tmp) / "o.json", "json"); t_w = time.process_time() - t
+        print("\n| stage (in-process CPU s) | decode | features | LSTM | whole track_file | write json |")
+        print("|---|---|---|---|---|---|")
+        print(f"| {seconds / 60:.0f} min | {t_dec:.3f} | {t_feat:.3f} | {t_lstm:.3f} | {t_all:.3f} | {t_w:.3f} |")
+
+
+if __name__ == "__main__":
+    main()

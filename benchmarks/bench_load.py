@@ -1,0 +1,213 @@
+"""Many streams at once: N publishers, each paced in real time, each with a watcher.
+
+    python benchmarks/bench_load.py                       # N = 25, 50, 100, ... until one fails
+    python benchmarks/bench_load.py --n 100,200 --seconds 20 --all
+
+For each N a fresh server process is started; every publisher streams real speech in 20 ms
+messages (start times spread over one message period, as independent streamers would be) and
+a watcher of its room records when each viseme event arrives. Latency is (watcher arrival) -
+(send time of the message holding the frame's t_ms). A run passes when p95 <= 150 ms and every
+watcher got every frame. Server memory is its peak RSS during the run.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import bisect
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).parent))
+
+from bench_latency import speech  # noqa: E402
+
+TARGET_P95_MS = 150.0
+
+
+class Pair:
+    def __init__(self, i: int):
+        self.i = i
+        self.room = f"load{i}"
+        self.pub = None
+        self.watch = None
+        self.sent: list[tuple[int, float]] = []
+        self.arrivals: list[tuple[int, float, float]] = []  # (frame, t_ms, perf_counter)
+        self.end_frames: int | None = None
+        self.watch_end = False
+        self.lagged = 0
+        self.errors: list[str] = []
+
+
+async def watcher(p: Pair) -> None:
+    import aiohttp
+    async for msg in p.watch:
+        if msg.type != aiohttp.WSMsgType.TEXT:
+            break
+        now = time.perf_counter()
+        ev = json.loads(msg.data)
+        t = ev.get("type")
+        if t == "viseme":
+            p.arrivals.append((ev["frame"], ev["t_ms"], now))
+        elif t == "end":
+            p.watch_end = True
+            return
+        elif t == "lagged":
+            p.lagged += ev["dropped"]
+        elif t == "error":
+            p.errors.append(ev["code"])
+
+
+async def publisher_reader(p: Pair) -> None:
+    import aiohttp
+    async for msg in p.pub:
+        if msg.type != aiohttp.WSMsgType.TEXT:
+            break
+        # The publisher gets its own copy of the events; only end matters here.
+        if '"type":"end"' in msg.data:
+            p.end_frames = json.loads(msg.data)["frames"]
+            return
+        if '"type":"error"' in msg.data:
+            p.errors.append(json.loads(msg.data)["code"])
+
+
+async def run_load(url: str, n: int, audio: np.ndarray, rate: int, chunk_ms: float, rss_probe) -> dict:
+    import aiohttp
+    step = int(rate * chunk_ms / 1000)
+    chunks = [audio[i:i + step].astype("<i2").tobytes() for i in range(0, len(audio), step)]
+    ends = np.cumsum([len(c) // 2 for c in chunks])
+    pairs = [Pair(i) for i in range(n)]
+    conn = aiohttp.TCPConnector(limit=0)
+    async with aiohttp.ClientSession(connector=conn) as session:
+        hello = json.dumps({"type": "hello", "sample_rate": rate, "format": "pcm16", "channels": 1})
+        sem = asyncio.Semaphore(50)
+
+        async def open_pair(p: Pair) -> None:
+            async with sem:
+                p.watch = await session.ws_connect(f"{url}/v1/watch?room={p.room}", max_msg_size=0)
+                await p.watch.receive_str()  # watching
+                p.pub = await session.ws_connect(f"{url}/v1/stream?room={p.room}", max_msg_size=0)
+                await p.pub.send_str(hello)
+                ready = json.loads(await p.pub.receive_str())
+                assert ready["type"] == "ready", ready
+                await p.watch.receive_str()  # the watcher's copy of ready
+        await asyncio.gather(*(open_pair(p) for p in pairs))
+        tasks = [asyncio.ensure_future(watcher(p)) for p in pairs] + \
+                [asyncio.ensure_future(publisher_reader(p)) for p in pairs]
+
+        # One scheduler for all publishers: each has its own phase within the message period.
+        period_s = chunk_ms / 1000
+        t0 = time.perf_counter() + 0.2
+        phase = [t0 + period_s * i / n for i in range(n)]
+        nxt = [0] * n
+        peak_rss = 0
+        last_probe = 0.0
+        cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+        wall0 = time.perf_counter()
+        while True:
+            now = time.perf_counter()
+            done = True
+            for i, p in enumerate(pairs):
+                k = nxt[i]
+                if k >= len(chunks):
+                    continue
+                done = False
+                if phase[i] + (k + 1) * period_s <= now:
+                    try:
+                        await p.pub.send_bytes(chunks[k])
+                    except ConnectionError as e:
+                        p.errors.append(f"send: {e}")
+                        nxt[i] = len(chunks)
+                        continue
+                    p.sent.append((int(ends[k]), time.perf_counter()))
+                    nxt[i] = k + 1
+            if now - last_probe > 0.5:
+                peak_rss = max(peak_rss, rss_probe() or 0)
+                last_probe = now
+            if done:
+                break
+            await asyncio.sleep(0.002)
+        for p in pairs:
+            await p.pub.send_str('{"type": "end"}')
+        try:
+            await asyncio.wait_for(asyncio.gather(*tasks), 60)
+        except asyncio.TimeoutError:
+            pass
+        cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+        wall = time.perf_counter() - wall0
+        client_cpu = (cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime) / wall
+        peak_rss = max(peak_rss, rss_probe() or 0)
+        for p in pairs:
+            await p.pub.close()
+            await p.watch.close()
+
+    lat, lost, errors = [], 0, 0
+    for p in pairs:
+        sent_ends = [e for e, _ in p.sent]
+        got = {f for f, _, _ in p.arrivals}
+        if p.end_frames is None or not p.watch_end:
+            lost += 1 if p.end_frames is None else p.end_frames - len(got)
+        else:
+            lost += p.end_frames - len(got)
+        lost += p.lagged
+        errors += len(p.errors)
+        for f, t_ms, arrived in p.arrivals:
+            j = bisect.bisect_right(sent_ends, int(t_ms * rate / 1000))
+            if j < len(p.sent):
+                lat.append(1000 * (arrived - p.sent[j][1]))
+    lat = np.asarray(lat)
+    return {"n": n, "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)),
+            "p99": float(np.percentile(lat, 99)), "lost": int(lost), "errors": errors,
+            "rss_mb": peak_rss / 2 ** 20, "client_cpu": client_cpu, "frames": int(len(lat))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", default="25,50,100,150,200,300,400,500", help="comma-separated stream counts")
+    ap.add_argument("--seconds", type=float, default=20.0, help="audio per stream")
+    ap.add_argument("--rate", type=int, default=48000)
+    ap.add_argument("--chunk-ms", type=float, default=20.0)
+    ap.add_argument("--all", action="store_true", help="go on after a failing N")
+    args = ap.parse_args(argv)
+
+    from server.testing import ServerProcess
+    audio = speech(args.seconds, args.rate)
+    ns = [int(v) for v in args.n.split(",")]
+    rows = []
+    print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
+          f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
+    print()
+    print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU | client CPU | pass |")
+    print("|-----|--------|--------|--------|-------------|--------|---------------|------------|------------|------|")
+    best = None
+    for n in ns:
+        with ServerProcess("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100)) as srv:
+            cpu0, w0 = srv.cpu_s(), time.perf_counter()
+            r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
+            r["server_cpu"] = (srv.cpu_s() - cpu0) / (time.perf_counter() - w0)
+        ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0
+        rows.append(r)
+        print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "
+              f"{r['errors']:6d} | {r['rss_mb']:13.0f} | {100 * r['server_cpu']:9.0f}% | "
+              f"{100 * r['client_cpu']:9.0f}% | {'yes' if ok else 'NO':>4} |", flush=True)
+        if ok:
+            best = r
+        elif not args.all:
+            break
+    print()
+    if best:
+        print(f"largest passing N: {best['n']} (p95 {best['p95']:.0f} ms, server RSS {best['rss_mb']:.0f} MB)")
+    else:
+        print("no N passed")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,141 @@
+"""DTW audio time-warping: carry a labelled rendition's track onto another recording of the text.
+
+As in the reference paper: two recordings of the same sentence are aligned by dynamic time
+warping of their cepstra, and each hop of the unlabelled one takes the label of the hop of
+the labelled one it is matched to. Used to label recordings nobody aligned, such as a user
+reading the prompts in their own voice, from a synthetic rendition with exact timings.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .features import FeatureConfig, compute_features, hop_centres_ms
+from .visemes import joint_segments, sample_segments
+
+# Cepstra without c0 (loudness) and without deltas: the spectral shape is what two voices saying
+# the same phone share; per-utterance normalisation removes each voice's own average timbre.
+_CEPSTRA = slice(1, 13)
+
+
+def alignment_features(feats: np.ndarray) -> np.ndarray:
+    """(n, 28) features -> (n, 12) per-utterance normalised cepstra for matching."""
+    c = feats[:, _CEPSTRA].astype(np.float64)
+    return (c - c.mean(0)) / (c.std(0) + 1e-6)
+
+
+def dtw_path(a: np.ndarray, b: np.ndarray, band: float = 0.25) -> np.ndarray:
+    """Optimal warping path between (n, d) and (m, d) sequences, as (k, 2) index pairs.
+
+    Steps (1,0), (0,1), (1,1); a Sakoe-Chiba band of ``band`` times the longer length (at
+    least the length difference) keeps the path near the diagonal, as two readings of one
+    sentence differ in tempo, not in order.
+    """
+    n, m = len(a), len(b)
+    if not n or not m:
+        raise ValueError("cannot align an empty sequence")
+    cost = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+    width = max(int(band * max(n, m)), abs(n - m) + 1)
+    acc = np.full((n + 1, m + 1), np.inf)
+    acc[0, 0] = 0.0
+    step = np.zeros((n, m), np.int8)  # 0 diagonal, 1 from above (i-1), 2 from the left (j-1)
+    for i in range(1, n + 1):
+        centre = int(round(i * m / n))
+        lo, hi = max(1, centre - width), min(m, centre + width)
+        j = np.arange(lo, hi + 1)
+        diag, up = acc[i - 1, j - 1], acc[i - 1, j]
+        best = np.minimum(diag, up)
+        choice = np.where(diag <= up, 0, 1)
+        row = cost[i - 1, j - 1]
+        # The left neighbour depends on this row's own values: a running pass along the row.
+        vals = np.empty(len(j))
+        prev = np.inf
+        for k in range(len(j)):
+            v = best[k]
+            c = 0
+            if prev < v:
+                v, c = prev, 2
+            else:
+                c = choice[k]
+            vals[k] = v + row[k]
+            step[i - 1, j[k] - 1] = c
+            prev = vals[k]
+        acc[i, lo:hi + 1] = vals
+    if not np.isfinite(acc[n, m]):
+        raise ValueError("no warping path within the band")
+    i, j, path = n - 1, m - 1, []
+    while i >= 0 and j >= 0:
+        path.append((i, j))
+        s = step[i, j]
+        if i == 0 and j == 0:
+            break
+        if s == 0:
+            i, j = i - 1, j - 1
+        elif s == 1:
+            i -= 1
+        else:
+            j -= 1
+    return np.array(path[::-1])
+
+
+def transfer_labels(ref_feats: np.ndarray, ref_labels: np.ndarray, target_feats: np.ndarray) -> np.ndarray:
+    """Per-hop labels of the target: each target hop takes the label of its matched reference hop.
+
+    Where several reference hops match one target hop, the middle one decides.
+    """
+    path = dtw_path(alignment_features(ref_feats), alignment_features(target_feats))
+    out = np.zeros(len(target_feats), np.int64)
+    for j in range(len(target_feats)):
+        i = path[path[:, 1] == j, 0]
+        out[j] = ref_labels[i[len(i) // 2]]
+    return out
+
+
+def hop_labels(phones, n_hops: int, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    return sample_segments(joint_segments(phones), hop_centres_ms(n_hops, cfg) / 1000.0)
+
+
+def transfer_phones(ref_audio: np.ndarray, ref_phones, target_audio: np.ndarray,
+                    cfg: FeatureConfig = FeatureConfig()) -> list[tuple[float, float, str]]:
+    """The reference's phones warped onto the target recording, as ``(start_s, end_s, phone)``.
+
+    Each reference phone boundary moves to the target time its hop is matched to, so the
+    result is a phone file like any other and goes through the same tables.
+    """
+    ra, ta = compute_features(ref_audio, cfg), compute_features(target_audio, cfg)
+    path = dtw_path(alignment_features(ra), alignment_features(ta))
+    hop_s = cfg.hop_ms / 1000.0
+    # For each reference hop, the first target hop matched to it.
+    first = np.full(len(ra), -1)
+    for i, j in path[::-1]:
+        first[i] = j
+    dur = len(target_audio) / cfg.sample_rate
+
+    def warp(t):
+        i = min(len(ra) - 1, int(t / hop_s))
+        return min(dur, first[i] * hop_s)
+
+    out = []
+    for s, e, p in ref_phones:
+        ws = 0.0 if not out else out[-1][1]
+        we = dur if e >= ref_phones[-1][1] - 1e-9 else max(ws, warp(e))
+        if we > ws:
+            out.append((ws, we, p))
+    return out
+
+
+def label_recordings(ref_dir: str | Path, ref_id: str, wavs: list[Path], out_dir: str | Path) -> list[Path]:
+    """Label recordings of one sentence from a reference rendition; writes ``<stem>.phones.tsv``."""
+    from .audio import load_audio
+    from .corpus import load_utterance
+    from .visemes import write_phones
+
+    ref_audio, ref_phones = load_utterance(ref_dir, ref_id)
+    out = []
+    for w in wavs:
+        phones = transfer_phones(ref_audio, ref_phones, load_audio(w))
+        p = Path(out_dir) / f"{Path(w).stem}.phones.tsv"
+        write_phones(p, phones)
+        out.append(p)
+    return out

@@ -1,0 +1,173 @@
+"""A real browser: Chromium's fake microphone plays a real recording into the mic page
+(getUserMedia -> AudioWorklet -> websocket -> engine), and the OBS page shows the frames."""
+import base64
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from server.app import ServerConfig
+from server.testing import ServerThread
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = "/usr/bin/chromium"
+CLIP = Path(__file__).parent / "data" / "real" / "LJ001-0002.wav"
+LEAD_S = 0.8   # silence before the speech: the page starts capturing a little after the device opens
+TAIL_S = 0.8
+TIMEOUT_MS = 30_000
+
+if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
+    pytest.skip("Debian's chromium is not installed (scripts/setup-test-deps.sh installs it)",
+                allow_module_level=True)
+
+
+def chromium_args(fake_wav=None):
+    args = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+            "--autoplay-policy=no-user-gesture-required"]
+    if fake_wav is not None:
+        # %noloop: play the file once, then silence, so the clip's place in the stream is unique.
+        args += ["--use-fake-device-for-media-stream", "--use-fake-ui-for-media-stream",
+                 f"--use-file-for-fake-audio-capture={fake_wav}%noloop"]
+    return args
+
+
+@pytest.fixture(scope="module")
+def fake_wav(tmp_path_factory):
+    x, rate = sf.read(str(CLIP), dtype="int16")
+    pad = lambda s: np.zeros(int(rate * s), np.int16)  # noqa: E731
+    path = tmp_path_factory.mktemp("fake") / "clip.wav"
+    sf.write(str(path), np.concatenate([pad(LEAD_S), x, pad(TAIL_S)]), rate, subtype="PCM_16")
+    return path
+
+
+@pytest.fixture(scope="module")
+def srv():
+    with ServerThread(ServerConfig(port=0)) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def browser(fake_wav):
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=chromium_args(fake_wav))
+        yield b
+        b.close()
+
+
+def best_offset(recorded, reference):
+    """Sample offset of reference inside recorded, by cross-correlation of envelopes then samples."""
+    from scipy.signal import fftconvolve
+    c = fftconvolve(recorded, reference[::-1], mode="valid")
+    return int(np.argmax(c))
+
+
+def test_mic_page_to_obs_page(srv, browser, tmp_path):
+    """Speech through the mic page moves the OBS page's mouth, on transparency, matching the offline track."""
+    import cv2
+    import soxr
+    from live2d_sync.lipsync import track_file, track_samples
+
+    room = "browser"
+    obs = browser.new_page(viewport={"width": 900, "height": 900})
+    obs.goto(f"{srv.http_url}/obs?room={room}")
+    obs.wait_for_function("window.obs && window.obs.state.connected && window.obs.state.frames > 0",
+                          timeout=TIMEOUT_MS)
+    stage = obs.evaluate("window.obs.state.stage")
+
+    mic = browser.new_page()
+    mic.goto(f"{srv.http_url}/mic?room={room}&record=1")
+    mic.wait_for_function("window.L2D !== undefined && window.view !== undefined", timeout=TIMEOUT_MS)
+    mic.click("#start")
+    mic.wait_for_function("window.mic.ready !== null", timeout=TIMEOUT_MS)
+    rate = mic.evaluate("window.mic.ready.sample_rate")
+
+    # Sample the OBS canvas while the clip plays.
+    snapshots = set()
+    deadline = time.monotonic() + LEAD_S + sf.info(str(CLIP)).duration + TAIL_S + 1.0
+    while time.monotonic() < deadline:
+        snapshots.add(obs.evaluate("document.getElementById('stage').toDataURL('image/png')"))
+        time.sleep(0.05)
+    mic.evaluate("window.mic.stop()")
+    mic.wait_for_function("window.mic.end !== null", timeout=TIMEOUT_MS)
+
+    events = mic.evaluate("window.mic.events")
+    frames = [e for e in events if e["type"] == "viseme"]
+    recorded = np.frombuffer(base64.b64decode(mic.evaluate("window.mic.recordedBase64()")), "<i2")
+    shown = obs.evaluate("window.obs.state.shown")
+
+    # 1. The OBS page showed different mouth pictures over the clip.
+    mouths = {s["mouth"] for s in shown if s.get("frame") is not None}
+    assert len(mouths) >= 2, mouths
+    assert len(snapshots) >= 2
+
+    # 2. Its background is transparent and the page fits the character without scroll bars.
+    png = obs.screenshot(omit_background=True)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img.shape[2] == 4
+    assert img[-1, -1, 3] == 0 and img[0, -1, 3] == 0, "page background is transparent"
+    assert img[..., 3].max() == 255, "the character is drawn"
+    layout = obs.evaluate("""() => ({bg: getComputedStyle(document.body).backgroundColor,
+        htmlBg: getComputedStyle(document.documentElement).backgroundColor,
+        sw: document.documentElement.scrollWidth, sh: document.documentElement.scrollHeight,
+        iw: innerWidth, ih: innerHeight, cw: document.getElementById('stage').width,
+        ch: document.getElementById('stage').height})""")
+    assert layout["bg"] == "rgba(0, 0, 0, 0)" and layout["htmlBg"] == "rgba(0, 0, 0, 0)"
+    assert layout["sw"] <= layout["iw"] and layout["sh"] <= layout["ih"], layout
+    assert (layout["cw"], layout["ch"]) == (stage["width"], stage["height"])
+
+    # 3. The events are exactly the offline track of the audio the page sent ...
+    assert len(recorded) > rate * 2
+    offline = track_samples(recorded.astype(np.float32) / 32768, rate)
+    want = [f.to_dict() for f in offline.frames]
+    got = [{"frame": e["frame"], "t": round(e["t_ms"] / 1000, 6), "viseme": e["viseme"],
+            "probabilities": e["probabilities"], "intensity": e["intensity"]} for e in frames]
+    assert got == want
+
+    # ... and that audio is the clip (through Chromium's resampler), so the mouths follow the
+    # clip's offline track where the clip plays.
+    x, clip_rate = sf.read(str(CLIP), dtype="float32")
+    ref = soxr.resample(x, clip_rate, rate).astype(np.float32)
+    rec = recorded.astype(np.float32) / 32768
+    off = best_offset(rec, ref)
+    aligned = rec[off:off + len(ref)]
+    corr = float(np.dot(aligned, ref) / (np.linalg.norm(aligned) * np.linalg.norm(ref) + 1e-9))
+    assert corr > 0.9, f"the page sent the clip (correlation {corr:.2f})"
+    clip_track = track_file(CLIP)
+    fps = clip_track.fps
+    shift_ms = 1000.0 * off / rate
+    agree = total = 0
+    for f in clip_track.frames:
+        k = int(round((f.t_ms + shift_ms) * fps / 1000.0 - 0.5))
+        if 0 <= k < len(frames):
+            total += 1
+            agree += frames[k]["viseme"] == f.viseme
+    assert total >= 0.9 * len(clip_track.frames)
+    assert agree / total >= 0.8, f"{agree}/{total} frames agree with the offline track"
+
+    mic.close()
+    obs.close()
+
+
+def test_obs_page_reconnects_after_restart(browser):
+    """The OBS page reconnects by itself when the server restarts on the same port."""
+    first = ServerThread(ServerConfig(port=0))
+    first.start()
+    port = first.port
+    page = browser.new_page()
+    try:
+        page.goto(f"{first.http_url}/obs?room=restart")
+        page.wait_for_function("window.obs && window.obs.state.frames > 0", timeout=TIMEOUT_MS)
+        first.stop()
+        page.wait_for_function("!window.obs.state.connected", timeout=TIMEOUT_MS)
+        with ServerThread(ServerConfig(port=port)):
+            page.wait_for_function("window.obs.state.connected && window.obs.state.reconnects >= 1",
+                                   timeout=TIMEOUT_MS)
+            page.wait_for_function("window.obs.state.frames >= 2", timeout=TIMEOUT_MS)
+    finally:
+        page.close()
+        first.stop()

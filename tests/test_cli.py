@@ -1,0 +1,57 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "live2d_sync.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=300, **kw)
+
+
+def test_export_file(tmp_path, speech_wav):
+    """`export speech.wav -o speech.json` writes Rhubarb JSON with the chosen set and rate."""
+    out = tmp_path / "speech.json"
+    r = run("export", speech_wav, "-o", out, "--mouth-set", "rhubarb", "--fps", "30")
+    assert r.returncode == 0, r.stderr
+    cues = json.loads(out.read_text())["mouthCues"]
+    assert {c["value"] for c in cues} <= set("ABCDEFGHX")
+    r = run("export", speech_wav, "-o", tmp_path / "f.json", "--format", "frames", "--fps", "60")
+    d = json.loads((tmp_path / "f.json").read_text())
+    assert d["fps"] == 60 and len(d["frames"]) == 114
+
+
+@pytest.mark.parametrize("content,msg", [(None, "no such file"), (b"", "empty"), (b"\0" * 44, "not readable")])
+def test_export_errors(tmp_path, content, msg):
+    """Bad input: a one-line error naming the file and the problem, exit 2, no traceback."""
+    p = tmp_path / "bad.wav"
+    if content is not None:
+        p.write_bytes(content)
+    r = run("export", p, "-o", tmp_path / "o.json")
+    assert r.returncode == 2
+    assert msg in r.stderr and "bad.wav" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_export_silent_file_is_an_error(tmp_path):
+    import numpy as np
+    import soundfile as sf
+
+    sf.write(tmp_path / "quiet.wav", np.zeros(16000), 16000)
+    r = run("export", tmp_path / "quiet.wav")
+    assert r.returncode == 2 and "silent" in r.stderr
+
+
+def test_eval_prints_table(real_dir, tmp_path):
+    """`eval DIR` prints both sets' tables and writes results and confusion PNGs."""
+    r = run("eval", real_dir, "--out", tmp_path, "-q")
+    assert r.returncode == 0, r.stderr
+    assert "### rhubarb set" in r.stdout and "### canonical set" in r.stdout and "closed R±1" in r.stdout
+    assert (tmp_path / "confusion_rhubarb.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "results.json").read_text())["rhubarb"]["overall"]["strict"] >= 0
+
+
+def test_model_info():
+    r = run("model")
+    assert r.returncode == 0
+    assert json.loads(r.stdout)["lookahead_ms"] <= 80

@@ -1,0 +1,43 @@
+import numpy as np
+import pytest
+
+from live2d_sync.evaluate import Counts, evaluate_dir, truth_frames
+from live2d_sync.visemes import MOUTH_SETS
+
+
+def counts(truth, pred, closed=1):
+    t, p = np.array(truth), np.array(pred)
+    return Counts(9).add(t, p, closed, len(t) / 24).metrics()
+
+
+def test_one_frame_late_is_perfect_within_tolerance():
+    """A prediction one frame late loses strict accuracy but none within one frame."""
+    truth = [0, 0, 2, 2, 2, 1, 1, 3, 3, 3, 0, 0]
+    late = [0] + truth[:-1]
+    m = counts(truth, late)
+    assert m["strict"] < 1 and m["tol1"] == 1
+    assert m["closed_R"] == 0.5 and m["closed_R1"] == 1 and m["closed_P"] == 0.5
+    assert m["trans_ratio"] == 1
+
+
+def test_frozen_mouth_has_no_transitions():
+    m = counts([0, 2, 2, 1, 3, 0], [2] * 6)
+    assert m["trans_ratio"] == 0 and np.isnan(m["closed_P"])
+
+
+def test_truth_frames_sample_frame_centres():
+    """A phone counts for the frames whose centre it covers."""
+    phones = [(0.0, 0.05, "sil"), (0.05, 0.1, "M"), (0.1, 0.2, "AA1")]
+    t = truth_frames(phones, 200, 24, "rhubarb")
+    assert [MOUTH_SETS["rhubarb"][i] for i in t] == ["X", "A", "D", "D", "D"]
+
+
+def test_evaluate_dir_scores_each_clip(real_dir, tmp_path):
+    """Evaluation runs the streaming engine over a folder and writes tracks score.py can read."""
+    res = evaluate_dir(real_dir, ("rhubarb", "canonical"), pred_dir=tmp_path)
+    for ms in ("rhubarb", "canonical"):
+        assert set(res[ms]["clips"]) == {"LJ001-0002", "bobby", "mfa_michael"}
+        o = res[ms]["overall"]
+        assert 0 <= o["strict"] <= o["tol1"] <= 1
+        assert res[ms]["counts"].frames == sum(np.ceil(d * 24 - 0.5) for d in (1.9, 1.359, 1.195))
+        assert len(list((tmp_path / ms).glob("*.json"))) == 3

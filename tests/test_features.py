@@ -1,0 +1,58 @@
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from live2d_sync.features import FeatureConfig, FeatureStream, compute_features, hop_centres_ms
+
+
+def _stream(audio, sizes, cfg=FeatureConfig()):
+    fs = FeatureStream(cfg)
+    out, i, k = [], 0, 0
+    while i < len(audio):
+        n = sizes[k % len(sizes)]
+        out.append(fs.push(audio[i:i + n]))
+        i += n
+        k += 1
+    out.append(fs.flush())
+    return np.concatenate(out)
+
+
+def test_shape_and_frame_count(speech_16k):
+    """One 28-d frame per started 10 ms hop of audio."""
+    f = compute_features(speech_16k)
+    assert f.shape == (-(-len(speech_16k) // 160), 28)
+    assert f.dtype == np.float32 and np.all(np.isfinite(f))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.integers(1, 40000), min_size=1, max_size=12))
+def test_any_chunking_gives_exactly_the_offline_features(speech_16k, sizes):
+    """Feeding the same audio in random chunk sizes (1 sample to seconds) changes no value."""
+    assert np.array_equal(_stream(speech_16k, sizes), compute_features(speech_16k))
+
+
+def test_chunking_with_mean_normalisation_is_exact(speech_16k):
+    """The causal cepstral mean normalisation carries its state across chunks exactly."""
+    cfg = FeatureConfig(cmn_ms=2000, cmn_init=tuple([1.0] * 13))
+    assert np.array_equal(_stream(speech_16k, [1, 333, 4000, 7], cfg), compute_features(speech_16k, cfg))
+
+
+def test_silence_is_finite_and_low_energy():
+    """Digital silence gives finite features with the lowest log-energy."""
+    f = compute_features(np.zeros(16000, np.float32))
+    assert np.all(np.isfinite(f))
+    loud = compute_features((0.3 * np.sin(np.arange(16000) * 0.2)).astype(np.float32))
+    assert f[:, 13].max() < loud[:, 13].min()
+
+
+def test_reset_starts_a_new_stream(speech_16k):
+    """After reset the stream computes from scratch, as a new object would."""
+    fs = FeatureStream()
+    fs.push(speech_16k[:5000])
+    fs.reset()
+    out = np.concatenate([fs.push(speech_16k), fs.flush()])
+    assert np.array_equal(out, compute_features(speech_16k))
+
+
+def test_hop_centres():
+    assert list(hop_centres_ms(3)) == [5.0, 15.0, 25.0]
+    assert FeatureConfig().lookahead_ms == 12.5 + 20

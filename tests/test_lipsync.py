@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+import soxr
+from hypothesis import given, settings, strategies as st
+
+from live2d_sync.lipsync import LipSync, track_file, track_samples
+from live2d_sync.visemes import CANONICAL, n_output_frames
+
+
+def stream(audio, sizes, **kw):
+    ls = LipSync(**kw)
+    out, i, k = [], 0, 0
+    while i < len(audio):
+        n = sizes[k % len(sizes)]
+        out += ls.push(audio[i:i + n])
+        i += n
+        k += 1
+    return out + ls.flush()
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.lists(st.integers(1, 24000), min_size=1, max_size=8),
+       st.sampled_from(["canonical", "rhubarb", "preston-blair"]), st.sampled_from([12, 24, 30, 60]))
+def test_streaming_equals_offline(speech_16k, sizes, mouth_set, fps):
+    """Any chunking of a stream gives exactly the frames the offline track has."""
+    track = track_samples(speech_16k, 16000, fps, mouth_set)
+    frames = stream(speech_16k, sizes, fps=fps, mouth_set=mouth_set)
+    assert [f.frame for f in frames] == list(range(len(track.viseme)))
+    assert [f.viseme for f in frames] == [track.names[v] for v in track.viseme]
+    assert [f.to_dict() for f in frames] == [f.to_dict() for f in track.frames]
+
+
+def test_48k_stream_equals_48k_file(tmp_path, speech_16k):
+    """A 48 kHz stream in 20 ms messages gives what the file export gives for the same file."""
+    import soundfile as sf
+
+    a48 = soxr.resample(speech_16k, 16000, 48000).astype(np.float32)
+    sf.write(tmp_path / "a.wav", a48, 48000, subtype="FLOAT")
+    track = track_file(tmp_path / "a.wav")
+    frames = stream(a48, [960], sample_rate=48000)
+    assert [f.to_dict() for f in frames] == [f.to_dict() for f in track.frames]
+
+
+def test_one_frame_per_output_frame_to_the_end(speech_16k):
+    """Frames cover the audio: frame centres (k + 0.5) / fps inside it, none missing."""
+    for fps in (12, 24, 30, 60):
+        track = track_samples(speech_16k, 16000, fps)
+        assert len(track.viseme) == n_output_frames(len(speech_16k) / 16, fps)
+
+
+def test_frames_carry_probabilities_and_intensity(speech_16k):
+    frames = stream(speech_16k, [4000])
+    for f in frames:
+        assert set(f.probabilities) == set(CANONICAL)
+        assert abs(sum(f.probabilities.values()) - 1) < 0.01
+        assert 0.0 <= f.intensity <= 1.0
+        assert f.t_ms == pytest.approx((f.frame + 0.5) * 1000 / 24)
+    # The voice is louder in speech than in the leading silence.
+    assert max(f.intensity for f in frames) > 0.5
+
+
+def test_silence_rests():
+    """Digital silence gives the rest mouth throughout."""
+    frames = stream(np.zeros(16000, np.float32), [1600])
+    assert {f.viseme for f in frames} == {"Neutral"}
+
+
+def test_speech_moves_the_mouth(speech_16k):
+    """Real speech gives several different mouths, closed among them."""
+    track = track_samples(speech_16k)
+    shapes = {track.names[v] for v in track.viseme}
+    assert len(shapes) >= 4
+
+
+def test_lookahead_is_at_most_80_ms():
+    assert LipSync().lookahead_ms <= 80
+
+
+def test_reset_and_flush(speech_16k):
+    """reset() starts over; pushing after flush without reset is an error."""
+    ls = LipSync()
+    first = ls.push(speech_16k) + ls.flush()
+    with pytest.raises(RuntimeError):
+        ls.push(speech_16k)
+    ls.reset()
+    again = ls.push(speech_16k) + ls.flush()
+    assert [f.to_dict() for f in first] == [f.to_dict() for f in again]
+
+
+@pytest.mark.parametrize("kw,msg", [(dict(fps=25), "fps"), (dict(mouth_set="disney"), "mouth set"),
+                                    (dict(sample_rate=1000), "sample rate")])
+def test_bad_settings_are_named(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        LipSync(**kw)

@@ -1,0 +1,476 @@
+"""The live service end to end: a real server on port 0, real websocket clients, the real engine."""
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+from websockets.asyncio.client import connect
+
+from server.app import ServerConfig
+from server.testing import ServerThread
+
+DATA = Path(__file__).parent / "data" / "real"
+CLIP = DATA / "LJ001-0002.wav"
+CLIP2 = DATA / "bobby.wav"
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 30
+
+
+@pytest.fixture(scope="module")
+def srv():
+    with ServerThread(ServerConfig(port=0)) as s:
+        yield s
+
+
+def run(coro, timeout_s=120):
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+def pcm16_chunks(path, chunk_ms=20):
+    x, rate = sf.read(str(path), dtype="int16")
+    step = int(rate * chunk_ms / 1000)
+    return rate, [x[i:i + step].astype("<i2").tobytes() for i in range(0, len(x), step)]
+
+
+def expected_frames(path=CLIP, fmt_fps=24, mouth_set="canonical"):
+    """The entries of `export --format frames` for the file."""
+    from live2d_sync.export import format_track
+    from live2d_sync.lipsync import track_file
+    return json.loads(format_track(track_file(path, fps=fmt_fps, mouth_set=mouth_set), "frames"))["frames"]
+
+
+def as_export_entry(ev):
+    """A viseme event in the shape of an export entry (t in seconds, no type or canonical)."""
+    return {"frame": ev["frame"], "t": round(ev["t_ms"] / 1000.0, 6), "viseme": ev["viseme"],
+            "probabilities": ev["probabilities"], "intensity": ev["intensity"]}
+
+
+async def recv_json(ws, timeout_s=TIMEOUT_S):
+    return json.loads(await asyncio.wait_for(ws.recv(), timeout_s))
+
+
+async def publish(url, hello, chunks, end=True, paced_s=0.0):
+    """Send a hello and chunks (paced_s apart), then end; return (ready, events up to and including end)."""
+    async with connect(url, max_size=None, max_queue=None) as ws:
+        await ws.send(json.dumps(hello))
+        ready = await recv_json(ws)
+        assert ready["type"] == "ready", ready
+        t0 = time.perf_counter()
+        for i, c in enumerate(chunks):
+            if paced_s:
+                await asyncio.sleep(max(0.0, t0 + (i + 1) * paced_s - time.perf_counter()))
+            await ws.send(c)
+        events = []
+        if end:
+            await ws.send(json.dumps({"type": "end"}))
+            while True:
+                ev = await recv_json(ws)
+                events.append(ev)
+                if ev["type"] in ("end", "error"):
+                    break
+        return ready, events
+
+
+async def collect_until_end(ws, n_ends=1):
+    events = []
+    ends = 0
+    while ends < n_ends:
+        ev = await recv_json(ws)
+        events.append(ev)
+        if ev["type"] == "end":
+            ends += 1
+    return events
+
+
+def visemes(events):
+    return [e for e in events if e["type"] == "viseme"]
+
+
+def test_ready_describes_the_stream(srv):
+    """ready carries protocol, fps, mouth set, its visemes and the engine's lookahead."""
+    from live2d_sync.lipsync import LipSync
+    rate, chunks = pcm16_chunks(CLIP)
+    ready, events = run(publish(f"{srv.ws_url}/v1/stream?room=ready", {"type": "hello", "sample_rate": rate}, []))
+    assert ready["protocol"] == 1 and ready["fps"] == 24 and ready["mouth_set"] == "canonical"
+    assert ready["lookahead_ms"] == pytest.approx(LipSync(sample_rate=rate).lookahead_ms)
+    assert "Neutral" in ready["visemes"] and len(ready["visemes"]) == 12
+    assert events[-1]["type"] == "end"
+
+
+def test_stream_frames_equal_export_frames(srv):
+    """A stream of a file in 20 ms messages gets exactly the frames `export --format frames` gives."""
+    rate, chunks = pcm16_chunks(CLIP)
+    hello = {"type": "hello", "sample_rate": rate, "format": "pcm16", "channels": 1}
+    ready, events = run(publish(f"{srv.ws_url}/v1/stream?room=equal", hello, chunks))
+    got = [as_export_entry(e) for e in visemes(events)]
+    want = expected_frames()
+    assert len(got) == len(want) > 30
+    assert got == want
+    assert [e["frame"] for e in visemes(events)] == list(range(len(want)))
+    end = events[-1]
+    assert end["type"] == "end" and end["frames"] == len(want)
+    assert end["duration_ms"] == pytest.approx(1000 * sf.info(str(CLIP)).duration)
+
+
+def test_stream_independent_of_message_sizes(srv):
+    """Odd-length messages of random sizes give the same frames as 20 ms messages."""
+    data = sf.read(str(CLIP), dtype="int16")[0].astype("<i2").tobytes()
+    rng = np.random.default_rng(1)
+    cuts = np.sort(rng.choice(np.arange(1, len(data)), size=150, replace=False))
+    chunks = [data[a:b] for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(data)])]
+    assert any(len(c) % 2 for c in chunks)
+    _, events = run(publish(f"{srv.ws_url}/v1/stream?room=sizes", {"type": "hello", "sample_rate": 16000}, chunks))
+    assert [as_export_entry(e) for e in visemes(events)] == expected_frames()
+
+
+def test_f32_48k_stream_matches_offline(srv):
+    """An f32 stream at 48 kHz (a browser's rate) equals the offline track of the same samples."""
+    import soxr
+    from live2d_sync.lipsync import track_samples
+    x, rate = sf.read(str(CLIP), dtype="float32")
+    x48 = soxr.resample(x, rate, 48000).astype(np.float32)
+    chunks = [x48[i:i + 960].astype("<f4").tobytes() for i in range(0, len(x48), 960)]
+    hello = {"type": "hello", "sample_rate": 48000, "format": "f32"}
+    _, events = run(publish(f"{srv.ws_url}/v1/stream?room=f32", hello, chunks))
+    want = [f.to_dict() for f in track_samples(np.clip(x48, -1, 1), 48000).frames]
+    assert [as_export_entry(e) for e in visemes(events)] == want
+
+
+def test_mouth_set_and_fps_from_hello(srv):
+    """A hello asking for Rhubarb at 30 fps gets the frames export gives for those options."""
+    rate, chunks = pcm16_chunks(CLIP)
+    hello = {"type": "hello", "sample_rate": rate, "mouth_set": "rhubarb", "fps": 30}
+    ready, events = run(publish(f"{srv.ws_url}/v1/stream?room=rhubarb", hello, chunks))
+    assert ready["mouth_set"] == "rhubarb" and ready["fps"] == 30 and "X" in ready["visemes"]
+    assert [as_export_entry(e) for e in visemes(events)] == expected_frames(fmt_fps=30, mouth_set="rhubarb")
+
+
+def test_unsupported_fps_refused_by_engine(srv):
+    """An fps the engine does not support is an unsupported_fps error naming it."""
+    async def go():
+        async with connect(f"{srv.ws_url}/v1/stream?room=fps") as ws:
+            await ws.send(json.dumps({"type": "hello", "sample_rate": 16000, "fps": 25}))
+            ev = await recv_json(ws)
+            assert ev["code"] == "unsupported_fps" and "25" in ev["message"]
+    run(go())
+
+
+def test_watchers_get_the_same_events(srv):
+    """Watchers that join before the publisher receive the publisher's events, end included."""
+    rate, chunks = pcm16_chunks(CLIP)
+
+    async def go():
+        watchers = [await connect(f"{srv.ws_url}/v1/watch?room=shared", max_queue=None) for _ in range(5)]
+        try:
+            for w in watchers:
+                hi = await recv_json(w)
+                assert hi == {"type": "watching", "protocol": 1, "room": "shared", "streaming": False}
+            tasks = [asyncio.ensure_future(collect_until_end(w)) for w in watchers]
+            ready, events = await publish(f"{srv.ws_url}/v1/stream?room=shared",
+                                          {"type": "hello", "sample_rate": rate}, chunks)
+            seen = await asyncio.gather(*tasks)
+        finally:
+            for w in watchers:
+                await w.close()
+        return ready, events, seen
+
+    ready, events, seen = run(go())
+    for s in seen:
+        assert s == [ready] + events
+
+
+def test_watcher_sees_successive_streams(srv):
+    """A watcher open all evening sees each new publisher's stream."""
+    rate, chunks = pcm16_chunks(CLIP2)
+
+    async def go():
+        async with connect(f"{srv.ws_url}/v1/watch?room=evening", max_queue=None) as w:
+            await recv_json(w)
+            task = asyncio.ensure_future(collect_until_end(w, n_ends=2))
+            for _ in range(2):
+                await publish(f"{srv.ws_url}/v1/stream?room=evening", {"type": "hello", "sample_rate": rate}, chunks)
+            return await task
+
+    seen = run(go())
+    assert [e["type"] for e in seen].count("ready") == 2
+    assert len(visemes(seen)) == 2 * len(expected_frames(CLIP2))
+
+
+def test_new_hello_after_end_starts_a_new_stream(srv):
+    """After end, the same connection may send a new hello and stream again from frame 0."""
+    rate, chunks = pcm16_chunks(CLIP2)
+
+    async def go():
+        async with connect(f"{srv.ws_url}/v1/stream?room=again", max_queue=None) as ws:
+            out = []
+            for _ in range(2):
+                await ws.send(json.dumps({"type": "hello", "sample_rate": rate}))
+                assert (await recv_json(ws))["type"] == "ready"
+                for c in chunks:
+                    await ws.send(c)
+                await ws.send('{"type": "end"}')
+                out.append(await collect_until_end(ws))
+            return out
+
+    a, b = run(go())
+    assert visemes(a) == visemes(b) and visemes(a)[0]["frame"] == 0
+
+
+def test_python_client_streams_a_file(srv):
+    """The Python client streams a file and gets the export's frames, with latencies measured."""
+    from server.client import stream_file
+    result = run(stream_file(srv.ws_url, "pyclient", CLIP, realtime=False))
+    assert [as_export_entry(e) for e in result.frames] == expected_frames()
+    assert result.end["frames"] == len(result.frames)
+
+
+def test_python_client_realtime_latency(srv):
+    """Paced in real time, visemes arrive within the lookahead plus a margin (the benchmark measures the target)."""
+    from server.client import stream_file
+    result = run(stream_file(srv.ws_url, "paced", CLIP, realtime=True))
+    lat = result.latencies_ms()
+    assert len(lat) > 20
+    # Generous: the machine is shared; benchmarks/bench_latency.py holds the 150 ms target.
+    assert np.median(lat) <= result.ready["lookahead_ms"] + 100, lat
+
+
+def test_cli_stream_file(srv):
+    """`stream --file` prints the events as JSON lines and exits 0."""
+    out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "cli", "--file", str(CLIP2),
+                          "--url", srv.http_url, "--json", "--fast"], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    events = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+    assert events[-1]["type"] == "end"
+    assert [as_export_entry(e) for e in visemes(events)] == expected_frames(CLIP2)
+
+
+def test_cli_stream_reports_refusal(srv):
+    """`stream` against a bad room exits 1 with the server's error."""
+    out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "../x", "--file", str(CLIP2),
+                          "--url", srv.http_url, "--fast"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 1 and "bad_room" in out.stderr
+
+
+def http(srv_or_url, path, data=None, headers=None, method=None):
+    url = (srv_or_url if isinstance(srv_or_url, str) else srv_or_url.http_url) + path
+    req = urllib.request.Request(url, data=data, headers=headers or {}, method=method)
+    try:
+        with urllib.request.urlopen(req, timeout=TIMEOUT_S) as r:
+            return r.status, r.headers, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.headers, e.read()
+
+
+@pytest.mark.parametrize("fmt", ["json", "tsv", "xml", "dat", "frames"])
+def test_export_endpoint_formats(srv, fmt):
+    """POST /v1/export returns what `export` writes for the same file, in each format."""
+    from live2d_sync.export import format_track
+    from live2d_sync.lipsync import track_file
+    status, headers, body = http(srv, f"/v1/export?format={fmt}", CLIP.read_bytes(), method="POST")
+    assert status == 200, body
+    track = track_file(CLIP)
+    track.sound_file = ""
+    assert body.decode() == format_track(track, fmt)
+
+
+def test_export_multipart(srv):
+    """A multipart form upload with a 'file' field works like a raw body."""
+    boundary = "xBOUNDARYx"
+    body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"s.wav\"\r\n"
+            f"Content-Type: audio/wav\r\n\r\n").encode() + CLIP.read_bytes() + f"\r\n--{boundary}--\r\n".encode()
+    status, _, out = http(srv, "/v1/export?format=frames&mouth_set=preston-blair", body,
+                          {"Content-Type": f"multipart/form-data; boundary={boundary}"}, "POST")
+    assert status == 200
+    frames = json.loads(out)["frames"]
+    assert frames == expected_frames(mouth_set="preston-blair")
+
+
+@pytest.mark.parametrize("query,body,code,status", [
+    ("format=json", b"", "bad_audio", 400),
+    ("format=json", b"this is not audio at all" * 10, "bad_audio", 400),
+    ("format=mp4", b"x", "bad_format", 400),
+    ("mouth_set=klingon", b"x", "unsupported_mouth_set", 400),
+    ("fps=abc", b"x", "unsupported_fps", 400),
+])
+def test_export_errors(srv, query, body, code, status):
+    """Bad uploads and parameters get a JSON error naming the problem."""
+    got, _, out = http(srv, f"/v1/export?{query}", body, method="POST")
+    assert got == status
+    err = json.loads(out)
+    assert err["type"] == "error" and err["code"] == code and err["message"]
+
+
+def test_pages_and_static(srv):
+    """The mic, OBS and index pages and their scripts are served; other paths are not."""
+    for path, kind in [("/", "text/html"), ("/mic?room=a", "text/html"), ("/obs?room=a", "text/html"),
+                       ("/static/viewer.js", "javascript"), ("/static/capture-worklet.js", "javascript")]:
+        status, headers, body = http(srv, path)
+        assert status == 200 and kind in headers["Content-Type"], path
+    for path in ["/static/..%2fapp.py", "/static/app.py", "/static/.hidden.js", "/mic?room=../../etc"]:
+        status, _, _ = http(srv, path)
+        assert status in (400, 404), path
+
+
+def test_obs_page_is_transparent_and_scrollless():
+    """The OBS page declares a transparent background and hides overflow."""
+    html = (ROOT / "server" / "static" / "obs.html").read_text()
+    assert "background: transparent" in html and "overflow: hidden" in html
+
+
+def test_info(srv):
+    """/v1/info lists the protocol, formats, characters and the lookahead."""
+    status, _, body = http(srv, "/v1/info")
+    info = json.loads(body)
+    assert status == 200 and info["protocol"] == 1 and info["lookahead_ms"] > 0
+    assert info["default_character"] in info["characters"]
+
+
+# --- OBS frames -------------------------------------------------------------------------------
+
+async def obs_session(url, until_end=True, max_msgs=5000):
+    """Read an OBS socket: (stage message, {state id: png}, [frame messages])."""
+    import struct
+    sprites, frames = {}, []
+    async with connect(url, max_size=None, max_queue=None) as ws:
+        stage = await recv_json(ws)
+        for _ in range(max_msgs):
+            msg = await asyncio.wait_for(ws.recv(), TIMEOUT_S)
+            if isinstance(msg, bytes):
+                sid = struct.unpack("<I", msg[:4])[0]
+                assert sid not in sprites, "a state's PNG is sent once per viewer"
+                sprites[sid] = msg[4:]
+                continue
+            m = json.loads(msg)
+            assert m["type"] == "frame", m
+            assert m["state"] in sprites, "a state's PNG comes before its first frame"
+            frames.append(m)
+            if until_end and m.get("event") == "end":
+                break
+    return stage, sprites, frames
+
+
+def test_obs_frames_follow_the_stream(srv):
+    """An OBS socket gets the character's size, a PNG with alpha per state, and a frame per viseme."""
+    import cv2
+    rate, chunks = pcm16_chunks(CLIP)
+
+    async def go():
+        obs = asyncio.ensure_future(obs_session(f"{srv.ws_url}/v1/obs?room=obs1"))
+        await asyncio.sleep(0.3)
+        _, events = await publish(f"{srv.ws_url}/v1/stream?room=obs1", {"type": "hello", "sample_rate": rate},
+                                  chunks, paced_s=0.02)
+        return events, await obs
+
+    events, (stage, sprites, frames) = run(go())
+    assert stage["type"] == "stage" and stage["width"] > 0 and stage["height"] > 0
+    streamed = [f for f in frames if "frame" in f]
+    assert [f["frame"] for f in streamed] == [e["frame"] for e in visemes(events)]
+    assert len({f["state"] for f in streamed}) >= 2, "the mouth changes over the clip"
+    for png in sprites.values():
+        img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img.shape == (stage["height"], stage["width"], 4)
+        assert img[0, 0, 3] == 0 and img[..., 3].max() == 255, "transparent around an opaque character"
+    # Equal mouths get equal pictures; different pictures are different states.
+    assert len(set(sprites.values())) == len(sprites)
+
+
+def test_obs_unpaced_stream_drops_but_keeps_order(srv):
+    """Frames faster than real time may be dropped for OBS, never reordered, and the end arrives."""
+    rate, chunks = pcm16_chunks(CLIP)
+
+    async def go():
+        obs = asyncio.ensure_future(obs_session(f"{srv.ws_url}/v1/obs?room=fast"))
+        await asyncio.sleep(0.3)
+        await publish(f"{srv.ws_url}/v1/stream?room=fast", {"type": "hello", "sample_rate": rate}, chunks)
+        return await obs
+    _, _, frames = run(go())
+    numbers = [f["frame"] for f in frames if "frame" in f]
+    assert numbers == sorted(numbers) and frames[-1].get("event") == "end"
+
+
+def test_obs_encodes_each_state_once_for_all_viewers(srv):
+    """Twenty viewers of a room cost one encode per distinct state, not one per viewer."""
+    rate, chunks = pcm16_chunks(CLIP)
+
+    async def go():
+        viewers = [asyncio.ensure_future(obs_session(f"{srv.ws_url}/v1/obs?room=many")) for _ in range(20)]
+        await asyncio.sleep(0.5)
+        await publish(f"{srv.ws_url}/v1/stream?room=many", {"type": "hello", "sample_rate": rate}, chunks,
+                      paced_s=0.02)
+        return await asyncio.gather(*viewers)
+
+    results = run(go())
+    encodes, states = srv.call(lambda s: ({n: a.encodes for n, a in s.arts.items()},
+                                          {n: len(a.sprites) for n, a in s.arts.items()}))
+    assert encodes == states, "one encode per distinct state"
+    seen = [frozenset(sprites) for _, sprites, _ in results]
+    assert len(set(seen)) == 1, "every viewer got the same states"
+    for _, sprites, frames in results:
+        assert len(frames) >= 40 and frames[-1].get("event") == "end"
+
+
+def test_obs_unknown_character(srv):
+    """An unknown character is an unknown_character error naming it."""
+    async def go():
+        async with connect(f"{srv.ws_url}/v1/obs?room=x&character=nobody-here") as ws:
+            ev = await recv_json(ws)
+            await asyncio.wait_for(ws.wait_closed(), TIMEOUT_S)
+            return ev, ws.close_code
+    ev, code = run(go())
+    assert ev["code"] == "unknown_character" and "nobody-here" in ev["message"] and code == 1008
+
+
+def test_obs_idle_shows_the_character(srv):
+    """An OBS viewer of an empty room gets the resting character at once."""
+    async def go():
+        async with connect(f"{srv.ws_url}/v1/obs?room=idle", max_size=None) as ws:
+            stage = await recv_json(ws)
+            first = await asyncio.wait_for(ws.recv(), TIMEOUT_S)
+            second = json.loads(await asyncio.wait_for(ws.recv(), TIMEOUT_S))
+            return stage, first, second
+    stage, first, second = run(go())
+    assert isinstance(first, bytes) and first[4:12] == b"\x89PNG\r\n\x1a\n"
+    assert second["type"] == "frame" and second["mouth"] == "Neutral"
+
+
+# --- the serve command --------------------------------------------------------------------------
+
+def test_serve_command_prints_urls_and_serves():
+    """`serve --port 0` prints the mic and OBS URLs, serves them, and stops on SIGTERM."""
+    import re
+    import signal
+    proc = subprocess.Popen([sys.executable, "-m", "server", "serve", "--port", "0", "--room", "demo"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        lines = []
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not any("Ctrl-C" in l for l in lines):
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+        text = "".join(lines)
+        assert "/mic?room=demo" in text and "/obs?room=demo" in text, text + proc.stderr.read()
+        base = re.search(r"(http://127\.0\.0\.1:\d+)", text).group(1)
+        status, _, _ = http(base, "/mic?room=demo")
+        assert status == 200
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+
+
+def test_serve_refuses_public_address_without_token():
+    """`serve --host 0.0.0.0` without a token exits 2 and says why."""
+    out = subprocess.run([sys.executable, "-m", "server", "serve", "--host", "0.0.0.0", "--port", "0"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT,
+                         env={k: v for k, v in os.environ.items() if k != "LIVE2D_SYNC_TOKEN"})
+    assert out.returncode == 2 and "--token" in out.stderr

@@ -1,0 +1,92 @@
+"""The training path end to end on a tiny corpus rendered here: corpus -> train -> ONNX -> engine."""
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="training needs the 'train' extra")
+
+from live2d_sync.corpus import build_corpus, read_manifest  # noqa: E402
+from live2d_sync.lipsync import LipSync  # noqa: E402
+from live2d_sync.model import VisemeModel  # noqa: E402
+from live2d_sync.train import TrainConfig, _torch_model, export_onnx, train  # noqa: E402
+from live2d_sync.visemes import KNOWN_PHONES, SILENCE, read_phones, split_phone  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_corpus(tmp_path_factory):
+    text = tmp_path_factory.mktemp("text") / "s.txt"
+    text.write_text("t1\tThe boy was there when the sun rose.\nt2\tMy mom bought five blue pumpkins.\n")
+    out = tmp_path_factory.mktemp("corpus")
+    build_corpus(text, out, variants_per_voice=1, engines=("flite", "festival"), jobs=2, progress=False)
+    return out
+
+
+def test_corpus_layout(tiny_corpus):
+    """Every voice renders every sentence: wav, txt and phones that cover the file, in the manifest."""
+    import soundfile as sf
+
+    rows = read_manifest(tiny_corpus)
+    engines = {r["engine"] for r in rows}
+    assert engines == {"flite", "festival"}
+    assert len({r["speaker"] for r in rows}) == 8         # flite's five and festival's three
+    for r in rows:
+        info = sf.info(str(tiny_corpus / f"{r['id']}.wav"))
+        assert info.samplerate == 16000 and info.channels == 1
+        phones = read_phones(tiny_corpus / f"{r['id']}.phones.tsv")
+        assert phones[0][0] == 0 and phones[-1][1] == pytest.approx(info.duration, abs=0.002)
+        assert all(a[1] == pytest.approx(b[0]) for a, b in zip(phones, phones[1:]))
+        assert all(split_phone(p)[0] in KNOWN_PHONES | SILENCE for _, _, p in phones)
+        assert (tiny_corpus / f"{r['id']}.txt").read_text().strip()
+
+
+def test_rebuild_skips_done(tiny_corpus):
+    before = {p.name: p.stat().st_mtime for p in tiny_corpus.glob("*.wav")}
+    text = tiny_corpus.parent / "again.txt"
+    text.write_text("t1\tThe boy was there when the sun rose.\nt2\tMy mom bought five blue pumpkins.\n")
+    build_corpus(text, tiny_corpus, variants_per_voice=1, engines=("flite", "festival"), progress=False)
+    assert {p.name: p.stat().st_mtime for p in tiny_corpus.glob("*.wav")} == before
+
+
+def test_train_export_and_run(tiny_corpus, tmp_path):
+    """A short run writes an ONNX model whose metadata the engine reads and runs with."""
+    cfg = TrainConfig(hidden_size=16, epochs=1, steps_per_epoch=3, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5, delay_hops=3)
+    out = tmp_path / "tiny.onnx"
+    report = train([tiny_corpus], out, cfg, name="tiny", log=lambda *_: None)
+    assert report["steps"] == 3 and out.exists()
+    m = VisemeModel(out)
+    assert m.info.name == "tiny" and m.info.delay_hops == 3 and m.info.hidden_size == 16
+    assert m.info.training["utterances"] > 0
+    ls = LipSync(model=m)
+    assert ls.lookahead_ms == pytest.approx(12.5 + 20 + 30 + 20)
+    frames = ls.push(np.random.default_rng(0).normal(0, 0.1, 16000).astype(np.float32)) + ls.flush()
+    assert len(frames) == 24
+
+
+def test_torch_and_onnx_agree(tmp_path):
+    """The exported graph computes what the torch model does, state carried across calls."""
+    cfg = TrainConfig(hidden_size=24)
+    torch.manual_seed(0)
+    model = _torch_model(cfg, np.zeros(28), np.ones(28))
+    export_onnx(model, cfg, tmp_path / "m.onnx", "agree", {})
+    onnx_model = VisemeModel(tmp_path / "m.onnx")
+    x = np.random.default_rng(1).normal(size=(1, 120, 28)).astype(np.float32)
+    with torch.no_grad():
+        h = torch.zeros(1, 1, 24)
+        logits, _, _ = model(torch.from_numpy(x), h, h)
+        want = torch.softmax(logits, -1).numpy()
+    state = onnx_model.initial_state()
+    got = []
+    for a, b in [(0, 7), (7, 50), (50, 120)]:
+        p, state = onnx_model.run(x[:, a:b], state)
+        got.append(p)
+    assert np.allclose(np.concatenate(got, axis=1), want, atol=1e-5)
+
+
+def test_shipped_model_metadata():
+    """The shipped model carries its feature settings, classes and training record."""
+    m = VisemeModel()
+    assert m.info.features.dim == 28 and m.info.features.hop_ms == 10 and m.info.features.win_ms == 25
+    assert len(m.info.classes) == 17
+    assert json.dumps(m.info.training)
