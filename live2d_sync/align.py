@@ -125,17 +125,56 @@ def transfer_phones(ref_audio: np.ndarray, ref_phones, target_audio: np.ndarray,
     return out
 
 
-def label_recordings(ref_dir: str | Path, ref_id: str, wavs: list[Path], out_dir: str | Path) -> list[Path]:
-    """Label recordings of one sentence from a reference rendition; writes ``<stem>.phones.tsv``."""
+def label_own_recordings(recordings_dir: str | Path, reference_corpus: str | Path, out_dir: str | Path,
+                         reference_voice: str = "flite-slt", progress: bool = True) -> list[dict]:
+    """Turn a user's readings of corpus sentences into a labelled corpus folder.
+
+    Each recording is named by its sentence id (``arctic_a0001.wav``, any audio format); it gets
+    the phones of a synthetic rendition of that sentence warped onto it, and the output folder
+    has the corpus layout, so ``train`` can fine-tune on the user's own voice.
+    """
+    import soundfile as sf
+
     from .audio import load_audio
-    from .corpus import load_utterance
+    from .corpus import MANIFEST_COLUMNS, _write_manifest, load_utterance, read_manifest
+    from .export import find_audio
     from .visemes import write_phones
 
-    ref_audio, ref_phones = load_utterance(ref_dir, ref_id)
-    out = []
-    for w in wavs:
-        phones = transfer_phones(ref_audio, ref_phones, load_audio(w))
-        p = Path(out_dir) / f"{Path(w).stem}.phones.tsv"
-        write_phones(p, phones)
-        out.append(p)
-    return out
+    ref_rows = read_manifest(reference_corpus)
+    by_sentence: dict[str, list[dict]] = {}
+    for r in ref_rows:
+        by_sentence.setdefault(r.get("sentence", ""), []).append(r)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    files = find_audio(Path(recordings_dir))
+    if not files:
+        raise ValueError(f"{recordings_dir} holds no audio files")
+    it = files
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(files, unit="file", desc="labelling")
+    for w in it:
+        sid = w.stem
+        cands = by_sentence.get(sid)
+        if not cands:
+            raise ValueError(f"{w}: no rendition of sentence {sid!r} in {reference_corpus} "
+                             "(recordings are named by the sentence id they read)")
+        # A neutral-rate rendition of the preferred voice: tempo differences are what DTW absorbs.
+        cands = sorted(cands, key=lambda r: (not r["id"].startswith(reference_voice), r.get("rate_pct") != "100"))
+        ref = cands[0]
+        ref_audio, ref_phones = load_utterance(reference_corpus, ref["id"])
+        audio = load_audio(w)
+        phones = transfer_phones(ref_audio, ref_phones, audio)
+        uid = f"own__{sid}"
+        sf.write(str(out / f"{uid}.wav"), audio, 16000, subtype="PCM_16")
+        write_phones(out / f"{uid}.phones.tsv", phones)
+        (out / f"{uid}.txt").write_text((Path(reference_corpus) / f"{ref['id']}.txt").read_text(encoding="utf-8"),
+                                         encoding="utf-8")
+        rows.append(dict(id=uid, speaker="own", duration_s=f"{len(audio) / 16000:.3f}",
+                         label_source=f"dtw-transfer from {ref['id']}", license="user recording",
+                         origin=str(w), engine="recording", voice="own", rate_pct="", pitch_pct="",
+                         sentence=sid))
+    assert set(rows[0]) == set(MANIFEST_COLUMNS)
+    _write_manifest(out, rows)
+    return rows

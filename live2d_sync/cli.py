@@ -102,6 +102,19 @@ def cmd_corpus_build(args) -> int:
     return 0
 
 
+def cmd_corpus_label(args) -> int:
+    from .align import label_own_recordings
+    from .audio import AudioError
+
+    try:
+        rows = label_own_recordings(args.recordings, args.reference, args.output, args.reference_voice,
+                                    progress=not args.quiet)
+    except (ValueError, AudioError, FileNotFoundError) as e:
+        return _fail(str(e))
+    print(f"{args.output}: {len(rows)} recordings labelled by DTW from {args.reference}")
+    return 0
+
+
 def cmd_model(args) -> int:
     import json
 
@@ -174,6 +187,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--jobs", type=int, default=None)
     b.add_argument("-q", "--quiet", action="store_true")
     b.set_defaults(func=cmd_corpus_build)
+
+    lb = csub.add_parser("label", help="label your own readings of corpus sentences by DTW from a rendition")
+    lb.add_argument("--recordings", required=True, help="folder of <sentence_id>.wav (any audio format)")
+    lb.add_argument("--reference", required=True, help="a corpus folder that has renditions of those sentences")
+    lb.add_argument("--reference-voice", default="flite-slt", help="preferred rendition (id prefix)")
+    lb.add_argument("-o", "--output", required=True)
+    lb.add_argument("-q", "--quiet", action="store_true")
+    lb.set_defaults(func=cmd_corpus_label)
 
     m = sub.add_parser("model", help="show the model's settings, lookahead and training record")
     m.add_argument("--model")

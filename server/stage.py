@@ -95,7 +95,7 @@ class Viewer:
 
     counts = True
 
-    def __init__(self, send_bytes: Callable, send_str: Callable, maxlen: int = 4):
+    def __init__(self, send_bytes: Callable, send_str: Callable, maxlen: int = 16):
         self._send_bytes = send_bytes
         self._send_str = send_str
         self.queue: deque[tuple[Sprite | None, str]] = deque()
@@ -135,7 +135,7 @@ class Stage:
         self.art = art
         self.viewers: set[Viewer] = set()
         self._clock_ms = clock_ms or (lambda: time.monotonic() * 1000.0)
-        self._queue: deque[tuple[Any, tuple[str, bool, str], dict[str, Any]]] = deque(maxlen=16)
+        self._queue: deque[tuple[Any, tuple[str, bool, str], dict[str, Any]]] = deque(maxlen=32)
         self._busy = False
         self._mouth = REST
         self._mouth_set = "canonical"  # of the room's current stream

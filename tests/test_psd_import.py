@@ -11,7 +11,7 @@ from psd_tools import PSDImage
 from live2d_sync import cli_art
 from live2d_sync.character import check_character, load_character
 from live2d_sync.psd_import import PSDImportError, import_psd
-from live2d_sync.render import Compositor
+from live2d_sync.render import Compositor, over, premultiply, unpremultiply
 from live2d_sync.visemes import CANONICAL
 
 PUPPET = Path(__file__).parent / "data" / "puppet.psd"
@@ -43,19 +43,23 @@ def test_import_finds_every_viseme_the_eyes_and_skips_the_rest(imported):
 
 
 def _psd_view(psd: PSDImage, viseme: str, eyes_closed: bool) -> np.ndarray:
-    """The PSD composited as Character Animator would show it: one viseme, eyes open or shut."""
+    """The puppet as Character Animator shows it (one viseme, eyes open or shut), stacked from
+    the PSD's raw layer pixels, independently of psd-tools' compositor and of the importer."""
     def show(layer) -> bool:
-        parent = getattr(layer, "parent", None)
-        if parent is not None and getattr(parent, "name", "") == "Mouth":
+        if layer.parent is not None and getattr(layer.parent, "name", "") == "Mouth":
             return layer.name == viseme
         if "Blink" in layer.name:
             return eyes_closed
         if "Eyeball" in layer.name:
             return not eyes_closed
         return layer.visible
-    img = psd.composite(layer_filter=show)
-    rgba = np.asarray(img.convert("RGBA"), np.float32)
-    return rgba[..., [2, 1, 0, 3]]
+    acc = np.zeros((psd.height, psd.width, 4), np.float32)
+    for layer in psd.descendants():
+        if layer.is_group() or not show(layer):
+            continue
+        px = np.asarray(layer.topil().convert("RGBA"), np.float32)[..., [2, 1, 0, 3]]
+        over(acc, premultiply(px.astype(np.uint8)), layer.left, layer.top)
+    return unpremultiply(acc)
 
 
 def _premul(a: np.ndarray) -> np.ndarray:
