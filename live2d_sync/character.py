@@ -17,7 +17,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
@@ -448,7 +448,7 @@ class _Loader:
             return {}
         mode = names_mode
         if mode == "auto":
-            mode = _guess_mouth_set(t.keys())
+            mode = guess_mouth_set(t.keys())
         out: dict[Key, Sprite] = {}
         for label, v in t.items():
             try:
@@ -567,7 +567,7 @@ class _Loader:
         return (cast(v[0]), cast(v[1]))
 
 
-def _guess_mouth_set(labels: Iterable[str]) -> str | None:
+def guess_mouth_set(labels: Iterable[str]) -> str | None:
     """How bare [mouths] keys are read when ``names = "auto"``.
 
     Keys that are all Rhubarb letters, at least one not also a canonical name (D and F are in
@@ -617,6 +617,3 @@ def describe(character: Character) -> list[str]:
         lines.append(f"{SET_LABELS[s]}: " + "  ".join(parts))
     return lines
 
-
-def mouth_keys(names: Sequence[str] = CANONICAL) -> list[Key]:
-    return [("canonical", n) for n in names]

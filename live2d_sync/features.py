@@ -15,12 +15,12 @@ import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.signal import lfilter
 
 N_STATIC = 14  # 13 MFCC + log-energy
 LOG_ENERGY_INDEX = 13
 # Floors keep log() finite on digital silence (-100 dB of a full-scale frame's energy).
 POWER_FLOOR = 1e-10
+_BLOCK_FRAMES = 512
 
 
 @dataclass(frozen=True)
@@ -174,7 +174,10 @@ class FeatureStream:
         if n_new <= 0:
             return np.zeros((0, N_STATIC))
         view = np.lib.stride_tricks.sliding_window_view(self._buf, cfg.win)[::cfg.hop][:n_new]
-        out = self._static(np.ascontiguousarray(view))
+        # Blocks of frames that fit in cache: an FFT over minutes of frames at once runs ~20x
+        # slower per frame than in blocks, and rows are independent, so values do not change.
+        out = np.concatenate([self._static(np.ascontiguousarray(view[i:i + _BLOCK_FRAMES]))
+                              for i in range(0, n_new, _BLOCK_FRAMES)])
         self._buf = self._buf[n_new * cfg.hop:]
         self._static_done = n_total_frames
         return out
@@ -201,6 +204,8 @@ class FeatureStream:
         delta = num / (2.0 * sum(n * n for n in range(1, d + 1))) if d else np.zeros_like(num)
         static = at(0).copy()
         if cfg.cmn_ms:
+            from scipy.signal import lfilter  # only for mean normalisation: scipy is slow to import
+
             mean, zi = lfilter(self._cmn_b, self._cmn_a, static[:, :cfg.n_mfcc], axis=0,
                                zi=self._cmn_zi)
             self._cmn_zi = zi

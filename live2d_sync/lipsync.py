@@ -129,13 +129,18 @@ class LipSync:
 
     # --- hop level -------------------------------------------------------------------------
 
-    def _model_step(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Feature frames -> (set labels, canonical probs, log-energy) of the hops they finish."""
+    def _model_step(self, feats: np.ndarray, probs: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Feature frames -> (set labels, canonical probs, log-energy) of the hops they finish.
+
+        ``probs``: the model's output for ``feats`` when a batcher already ran it (state updated).
+        """
         d = self.model.info.delay_hops
         if not len(feats):
             return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros(0)
-        probs, self._state = self.model.run(feats[None], self._state)
-        probs = probs[0]
+        if probs is None:
+            probs, self._state = self.model.run(feats[None], self._state)
+            probs = probs[0]
         energy = np.concatenate(self._energy + [feats[:, LOG_ENERGY_INDEX].astype(np.float64)])
         first = self._steps
         self._steps += len(feats)
@@ -217,16 +222,23 @@ class LipSync:
 
     # --- public ------------------------------------------------------------------------------
 
-    def push_block(self, samples: np.ndarray) -> FrameBlock:
+    def features_for(self, samples: np.ndarray) -> np.ndarray:
+        """First half of a push: audio -> the feature frames the model must see next."""
         if self._finished:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
         x = np.asarray(samples, dtype=np.float32).reshape(-1)
         self._samples_in += len(x)
         y = self._resampler.push(x)
         self._samples_model += len(y)
-        feats = self._features.push(y)
-        self._finalize_hops(*self._model_step(feats), final=False)
+        return self._features.push(y)
+
+    def frames_from(self, feats: np.ndarray, probs: np.ndarray | None = None) -> FrameBlock:
+        """Second half of a push: model output (run here unless given) -> final frames."""
+        self._finalize_hops(*self._model_step(feats, probs), final=False)
         return self._emit_frames(None)
+
+    def push_block(self, samples: np.ndarray) -> FrameBlock:
+        return self.frames_from(self.features_for(samples))
 
     def flush_block(self) -> FrameBlock:
         if self._finished:
@@ -318,6 +330,37 @@ class Track:
             e = end_s if b == n else b / self.fps
             out.append((round(float(s), 3), round(float(max(e, s)), 3), self.names[self.viseme[a]]))
         return out
+
+
+def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
+    """Push audio to many streams sharing one model, batching their LSTM steps into one call
+    per time step; each stream gets exactly the frames its own ``push`` would give.
+
+    ONNX Runtime's LSTM computes each batch row independently, so batching changes no value.
+    """
+    feats = [ls.features_for(x) for ls, x in streams]
+    out: list[FrameBlock | None] = [None] * len(streams)
+    by_model: dict[int, list[int]] = {}
+    for i, (ls, _) in enumerate(streams):
+        by_model.setdefault(id(ls.model), []).append(i)
+    for idx in by_model.values():
+        model = streams[idx[0]][0].model
+        probs = {i: [] for i in idx}
+        longest = max(len(feats[i]) for i in idx)
+        for t in range(longest):
+            rows = [i for i in idx if len(feats[i]) > t]
+            x = np.stack([feats[i][t] for i in rows])[:, None, :]
+            h = np.concatenate([streams[i][0]._state[0] for i in rows], axis=1)
+            c = np.concatenate([streams[i][0]._state[1] for i in rows], axis=1)
+            p, (h, c) = model.run(x, (h, c))
+            for r, i in enumerate(rows):
+                streams[i][0]._state = (h[:, r:r + 1].copy(), c[:, r:r + 1].copy())
+                probs[i].append(p[r])
+        for i in idx:
+            ls = streams[i][0]
+            pr = np.concatenate(probs[i]) if probs[i] else None
+            out[i] = ls.frames_from(feats[i], pr)
+    return [ls.frames(b) for (ls, _), b in zip(streams, out)]
 
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",

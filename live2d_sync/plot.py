@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from live2d_sync.character import (SET_LABELS, Character, _guess_mouth_set, key_label, parse_viseme,
+from live2d_sync.character import (SET_LABELS, Character, guess_mouth_set, key_label, parse_viseme,
                                    to_canonical)
 from live2d_sync.visemes import CANONICAL, MOUTH_SETS
 
@@ -86,7 +86,7 @@ def read_json_track(path: str | Path, audio: str | Path | None = None) -> JsonTr
     cues.sort(key=lambda c: c[0])
     meta = data.get("metadata") if isinstance(data.get("metadata"), dict) else {}
     values = {v for _, _, v in cues}
-    mouth_set = _guess_mouth_set(values) if values else None
+    mouth_set = guess_mouth_set(values) if values else None
     explicit = meta.get("mouthSet")
     if isinstance(explicit, str) and explicit in MOUTH_SETS:
         mouth_set = explicit
@@ -173,7 +173,7 @@ def plot_track(track: JsonTrack, out: str | Path, character: Character | None = 
         except Exception as e:  # a broken file should still give the animator the track
             x, wave_note = None, f"audio not readable: {track.sound_file.name} ({e})"
         if x is not None and len(x):
-            t, lo, hi = _envelope(x, sr, width_px * 2)
+            t, lo, hi = _envelope(x, sr, width_px // 2)
             ax_w.fill_between(t, lo, hi, color="#3a6ea5", linewidth=0)
             peak = float(max(np.abs(lo).max(), np.abs(hi).max(), 1e-3))
             ax_w.set_ylim(-peak * 1.05, peak * 1.05)
@@ -278,7 +278,6 @@ def contact_sheet(character: Character, out: str | Path, cols: int = 6, thumb_px
     ax.set_anchor("E")
     ax.set_title("eyes open / closed" if character.has_blink else "character", fontsize=9)
     label = character.display_name or character.name
-    fig.suptitle(f"{label}: {len(keys)} mouth sprites", x=0.01, ha="left", fontsize=14, fontweight="bold")
     for i, k in enumerate(keys):
         r, c = divmod(i, cols)
         a = fig.add_subplot(gs[r, c + 1])
@@ -290,6 +289,10 @@ def contact_sheet(character: Character, out: str | Path, cols: int = 6, thumb_px
         others = users.get(k, [])
         short = [o.replace("Preston Blair", "PB") for o in others]
         a.set_xlabel("\n".join(_wrap(short, 22)) if short else " ", fontsize=7.5, color="#555")
+    # Title flush with the drawn character, so the tight crop leaves no empty margin.
+    fig.canvas.draw()
+    x0 = ax.get_window_extent().x0 / fig.bbox.width
+    fig.suptitle(f"{label}: {len(keys)} mouth sprites", x=x0, ha="left", fontsize=14, fontweight="bold")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100, bbox_inches="tight", facecolor="white")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from live2d_sync.character import (CheckReport, _guess_mouth_set, check_character, key_label, parse_viseme)
+from live2d_sync.character import (CheckReport, guess_mouth_set, check_character, key_label, parse_viseme)
 
 # Live rendering cost grows with pixels; Character Animator puppets are often 2000-4000 px,
 # far more than an overlay needs, so big canvases get a display scale (sprites stay full size).
@@ -189,7 +189,7 @@ def import_psd(psd_path: str | Path, out_dir: str | Path, *, force: bool = False
     # Mouths: one crop box for all, so every sprite shares the anchor at the box centre.
     children = [n for n in mouth_group]
     labels = [_clean(n.name) for n in children]
-    mode = _guess_mouth_set(labels)
+    mode = guess_mouth_set(labels)
     sprites: dict[str, tuple[str, np.ndarray]] = {}
     for node, label in zip(children, labels):
         try:

@@ -14,7 +14,7 @@ import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -294,8 +294,8 @@ def output_kind(out: str | Path) -> str:
         return "video-alpha"
     if suffix in VIDEO_SUFFIXES:
         return "video"
-    raise RenderError(f"{out}: unknown output type {p.suffix!r} (use .mp4, .mkv, .webm or .mov "
-                      f"for video with transparency, or a folder for PNG frames)")
+    raise RenderError(f"{out}: unknown output type {p.suffix!r} (use .mp4 or .mkv for video, "
+                      f".webm or .mov for video with transparency, or a folder for PNG frames)")
 
 
 def render_track(track: Any, character: Character, out: str | Path, *, fps: float | None = None,
@@ -326,8 +326,6 @@ def render_track(track: Any, character: Character, out: str | Path, *, fps: floa
     comp = Compositor(character, mouth_set=mouth_set)
     # Resolve names up front so a bad viseme fails before any file is written.
     states = [comp.state(n, blink and comp.eyes_closed_at(t)) for n, t in zip(names, times)]
-    for n in set(names):
-        comp.sprite(n)
     kind = output_kind(out)
     out = Path(out)
     if progress is None:

@@ -279,12 +279,6 @@ OPENINGS: dict[str, Opening] = {
 }
 
 
-def _upper(o: Pts) -> Pts:
-    """The upper boundary of a closed curve, left to right."""
-    top = o[o[:, 1] <= np.interp(o[:, 0], [o[:, 0].min(), o[:, 0].max()], [0, 0]) + 1e9]
-    return top
-
-
 def _split(o: Pts, cy: float) -> tuple[Pts, Pts]:
     """(upper boundary, lower boundary) of a superellipse around y = cy, both left to right."""
     i_left, i_right = int(np.argmin(o[:, 0])), int(np.argmax(o[:, 0]))
@@ -701,7 +695,7 @@ def preview(b: Built, viseme="Ah", eyes_closed=False) -> np.ndarray:
 
 NOVA = dict(
     skin="#8d5a3c", skin_shade="#754529", skin_light="#a46c4b", cheek="#b5604f",
-    hair="#232a4e", hair_light="#37437c", brow="#1c2140",
+    hair="#2b3566", hair_light="#41508f", brow="#1c2140",
     eye_white="#fff8f0", iris="#1d1b2c", iris_ring="#5b3b2a",
     phones="#ff6b5b", phones_dark="#2b2d42", phones_shade="#e24f42", cushion="#3b3e58",
     hoodie="#f4b942", hoodie_shade="#d99a2b", hoodie_dark="#b97e1f", string="#fff3d9", tee="#2b2d42",

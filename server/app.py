@@ -9,7 +9,6 @@ import asyncio
 import hmac
 import ipaddress
 import logging
-import os
 import re
 import time
 import weakref
@@ -25,7 +24,7 @@ from aiohttp import WSMsgType, web
 from . import __version__
 from .engine import EngineWorker, new_stream
 from .protocol import (
-    CLOSE_GOING_AWAY, CLOSE_NORMAL, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, EventQueue, Hello, Hub, Limits,
+    CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
     validate_character, validate_room, viseme_message,
 )
@@ -100,6 +99,11 @@ class Server:
         art = self.arts.get(name)
         if art is not None:
             return art
+        known = self.list_characters()
+        if name not in known:
+            # Checked before anything is loaded or kept, so unknown names cost nothing.
+            raise ProtocolError("unknown_character", f"character {name!r} is not available "
+                                f"(available: {', '.join(known) or 'none'})")
         lock = self._art_locks.setdefault(name, asyncio.Lock())
         async with lock:
             art = self.arts.get(name)
@@ -469,11 +473,13 @@ async def handle_obs(request: web.Request) -> web.WebSocketResponse:
                 stage.room = srv.hub.join_subscriber(room_name, stage, count_as_watcher=False)
                 srv.stages[key] = stage
             w, h = art.size
-            await ws.send_str(dumps({"type": "stage", "protocol": PROTOCOL_VERSION, "room": room_name,
-                                     "character": art.name, "width": w, "height": h}))
             viewer = Viewer(ws.send_bytes, ws.send_str)
+            # Joined before the first await, so a last viewer leaving meanwhile cannot close
+            # this stage under us; the viewer's frames wait until its sender runs.
             stage.add_viewer(viewer)
             try:
+                await ws.send_str(dumps({"type": "stage", "protocol": PROTOCOL_VERSION, "room": room_name,
+                                         "character": art.name, "width": w, "height": h}))
                 await _run_with_sender(ws, viewer.run(), "OBS viewers")
             finally:
                 stage.remove_viewer(viewer)
@@ -494,7 +500,6 @@ async def handle_obs(request: web.Request) -> web.WebSocketResponse:
 # --- HTTP --------------------------------------------------------------------------------------
 
 async def _page(request: web.Request, name: str) -> web.Response:
-    srv = request.app[SERVER]
     try:
         if "room" in request.query:
             validate_room(request.query["room"])
@@ -767,8 +772,6 @@ async def start_server(config: ServerConfig | None = None) -> RunningServer:
     await runner.setup()
     site = web.TCPSite(runner, config.host, config.port, reuse_address=True)
     await site.start()
-    port = site._server.sockets[0].getsockname()[1]  # the real port when config.port is 0
+    port = runner.addresses[0][1]  # the real port when config.port is 0
     return RunningServer(runner, app, config.host, port)
 
-
-CLOSE_CODES = {"normal": CLOSE_NORMAL, "going_away": CLOSE_GOING_AWAY}

@@ -26,7 +26,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    f"'Authorization: Bearer'); default ${TOKEN_ENV}")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="also accept websockets from pages of this origin (repeatable)")
-    p.add_argument("--character", default=None, help="default character of the OBS page")
+    p.add_argument("--character", default=None, help="default character of the OBS page (a name from art/ or $LIVE2D_SYNC_ART)")
     p.add_argument("--room", default="main", help="room shown in the printed URLs (default %(default)s)")
     p.add_argument("--max-rooms", type=int, default=None, help="rooms open at once")
     p.add_argument("--max-connections", type=int, default=None, help="websockets open at once")
@@ -81,6 +81,8 @@ def serve_command(args: argparse.Namespace) -> int:
 
     async def main() -> None:
         import signal
+        if os.environ.get("L2D_SWITCH_MS"):
+            sys.setswitchinterval(float(os.environ["L2D_SWITCH_MS"]) / 1000)
         try:
             running = await start_server(config)
         except OSError as e:

@@ -250,8 +250,13 @@ async def stream_mic(base_url: str, room: str, *, token: str | None = None, samp
                      device=None, chunk_ms: float = 20.0, stop: asyncio.Event | None = None, **kw) -> StreamResult:
     """Stream the default (or given) input device until ``stop`` is set."""
     import sounddevice as sd
+    try:
+        info = sd.query_devices(device, "input")
+    except (sd.PortAudioError, ValueError) as e:
+        raise StreamError("no_microphone", f"no microphone to record from ({e}); pick one with --device "
+                          "(`python -m sounddevice` lists them) or stream a file with --file") from None
     if sample_rate is None:
-        sample_rate = int(sd.query_devices(device, "input")["default_samplerate"])
+        sample_rate = int(info["default_samplerate"])
     stop = stop or asyncio.Event()
     url = ws_url(base_url, "/v1/stream", room, token)
     return await publish(url, _mic_chunks(sample_rate, chunk_ms, device, stop), sample_rate, "pcm16", 1, **kw)

@@ -92,3 +92,26 @@ def test_reset_and_flush(speech_16k):
 def test_bad_settings_are_named(kw, msg):
     with pytest.raises(ValueError, match=msg):
         LipSync(**kw)
+
+
+def test_batched_streams_equal_their_own_pushes(speech_16k):
+    """Many streams pushed together (one LSTM call per step) get exactly their solo frames."""
+    from live2d_sync.lipsync import push_many
+
+    offsets = [0, 1234, 5000]
+    solo = [stream(speech_16k[o:], [320]) for o in offsets]
+    streams = [LipSync() for _ in offsets]
+    got = [[] for _ in offsets]
+    rng = np.random.default_rng(3)
+    pos = list(offsets)
+    while any(p < len(speech_16k) for p in pos):
+        batch = []
+        for i, p in enumerate(pos):
+            n = int(rng.choice([160, 320, 960]))
+            batch.append((streams[i], speech_16k[p:p + n]))
+            pos[i] = p + n
+        for i, frames in enumerate(push_many(batch)):
+            got[i] += frames
+    for i, ls in enumerate(streams):
+        got[i] += ls.flush()
+        assert [f.to_dict() for f in got[i]] == [f.to_dict() for f in solo[i]]

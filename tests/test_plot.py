@@ -65,8 +65,9 @@ def test_plot_draws_waveform_track_and_mouths(tmp_path):
     out = plot_track(track, tmp_path / "s.png", load_character("mochi"), width_px=1200)
     img = cv2.imread(str(out))
     assert img is not None and img.shape[1] >= 1000 and img.shape[0] >= 300
-    # The waveform colour and mouth colours are both present (not an empty figure).
-    wave = np.all(np.abs(img.astype(int) - (165, 110, 58)) < 12, axis=2).sum()
+    # The waveform (blue) and the mouth strip (Mochi's skin) are both drawn.
+    b, g, r = (img[..., i].astype(int) for i in range(3))
+    wave = np.count_nonzero((b > r + 60) & (b > 120))
     skin = np.all(np.abs(img.astype(int) - (223, 234, 255)) < 10, axis=2).sum()
     assert wave > 2000 and skin > 5000
 

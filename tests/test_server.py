@@ -253,6 +253,29 @@ def test_cli_stream_file(srv):
     assert [as_export_entry(e) for e in visemes(events)] == expected_frames(CLIP2)
 
 
+def test_cli_stream_raw_stdin(srv):
+    """`stream --file - --raw-rate` streams raw PCM from a pipe (a TTS engine) as it arrives."""
+    from live2d_sync.lipsync import track_samples
+    x, rate = sf.read(str(CLIP2), dtype="int16")
+    out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "pipe", "--file", "-",
+                          "--raw-rate", str(rate), "--url", srv.http_url, "--json"], input=x.astype("<i2").tobytes(),
+                         capture_output=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    events = [json.loads(line) for line in out.stdout.decode().splitlines() if line.strip()]
+    want = [f.to_dict() for f in track_samples(x.astype(np.float32) / 32768, rate).frames]
+    assert [as_export_entry(e) for e in visemes(events)] == want
+
+
+def test_cli_stream_wav_on_stdin(srv):
+    """`stream --file -` also takes a whole WAV file on stdin."""
+    out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "pipewav", "--file", "-", "--fast",
+                          "--url", srv.http_url, "--json"], input=CLIP2.read_bytes(), capture_output=True,
+                         timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    events = [json.loads(line) for line in out.stdout.decode().splitlines() if line.strip()]
+    assert [as_export_entry(e) for e in visemes(events)] == expected_frames(CLIP2)
+
+
 def test_cli_stream_reports_refusal(srv):
     """`stream` against a bad room exits 1 with the server's error."""
     out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "../x", "--file", str(CLIP2),
