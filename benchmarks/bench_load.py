@@ -175,12 +175,14 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=int, default=48000)
     ap.add_argument("--chunk-ms", type=float, default=20.0)
     ap.add_argument("--all", action="store_true", help="go on after a failing N")
+    ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")
     args = ap.parse_args(argv)
 
     from server.testing import ServerProcess
     audio = speech(args.seconds, args.rate)
     ns = [int(v) for v in args.n.split(",")]
     rows = []
+    print(f"engine backend: {args.engine or 'default'}; server RSS and CPU include the engine process")
     print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
           f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
     print()
@@ -188,10 +190,13 @@ def main(argv=None) -> int:
     print("|-----|--------|--------|--------|-------------|--------|---------------|------------|------------|------|")
     best = None
     for n in ns:
-        with ServerProcess("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100)) as srv:
-            cpu0, w0 = srv.cpu_s(), time.perf_counter()
+        extra = ["--engine", args.engine] if args.engine else []
+        with ServerProcess("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100),
+                           *extra) as srv:
+            cpu0, w0 = srv.cpu_s() + srv.children_cpu_s(), time.perf_counter()
             r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
-            r["server_cpu"] = (srv.cpu_s() - cpu0) / (time.perf_counter() - w0)
+            r["server_cpu"] = (srv.cpu_s() + srv.children_cpu_s() - cpu0) / (time.perf_counter() - w0)
+            r["rss_mb"] = max(r["rss_mb"], 0) + (srv.children_rss_bytes() or 0) / 2 ** 20
         ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0
         rows.append(r)
         print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "

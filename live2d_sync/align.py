@@ -28,55 +28,19 @@ def alignment_features(feats: np.ndarray) -> np.ndarray:
 def dtw_path(a: np.ndarray, b: np.ndarray, band: float = 0.25) -> np.ndarray:
     """Optimal warping path between (n, d) and (m, d) sequences, as (k, 2) index pairs.
 
-    Steps (1,0), (0,1), (1,1); a Sakoe-Chiba band of ``band`` times the longer length (at
-    least the length difference) keeps the path near the diagonal, as two readings of one
-    sentence differ in tempo, not in order.
+    dtaidistance's C implementation (Euclidean frame distance, steps (1,0), (0,1), (1,1)); a
+    band of ``band`` times the longer length (at least the length difference) keeps the path
+    near the diagonal, as two readings of one sentence differ in tempo, not in order.
     """
+    from dtaidistance import dtw_ndim
+
     n, m = len(a), len(b)
     if not n or not m:
         raise ValueError("cannot align an empty sequence")
-    cost = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
-    width = max(int(band * max(n, m)), abs(n - m) + 1)
-    acc = np.full((n + 1, m + 1), np.inf)
-    acc[0, 0] = 0.0
-    step = np.zeros((n, m), np.int8)  # 0 diagonal, 1 from above (i-1), 2 from the left (j-1)
-    for i in range(1, n + 1):
-        centre = int(round(i * m / n))
-        lo, hi = max(1, centre - width), min(m, centre + width)
-        j = np.arange(lo, hi + 1)
-        diag, up = acc[i - 1, j - 1], acc[i - 1, j]
-        best = np.minimum(diag, up)
-        choice = np.where(diag <= up, 0, 1)
-        row = cost[i - 1, j - 1]
-        # The left neighbour depends on this row's own values: a running pass along the row.
-        vals = np.empty(len(j))
-        prev = np.inf
-        for k in range(len(j)):
-            v = best[k]
-            c = 0
-            if prev < v:
-                v, c = prev, 2
-            else:
-                c = choice[k]
-            vals[k] = v + row[k]
-            step[i - 1, j[k] - 1] = c
-            prev = vals[k]
-        acc[i, lo:hi + 1] = vals
-    if not np.isfinite(acc[n, m]):
-        raise ValueError("no warping path within the band")
-    i, j, path = n - 1, m - 1, []
-    while i >= 0 and j >= 0:
-        path.append((i, j))
-        s = step[i, j]
-        if i == 0 and j == 0:
-            break
-        if s == 0:
-            i, j = i - 1, j - 1
-        elif s == 1:
-            i -= 1
-        else:
-            j -= 1
-    return np.array(path[::-1])
+    window = max(int(band * max(n, m)), abs(n - m) + 1)
+    path = dtw_ndim.warping_path(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64),
+                                 window=window, use_c=True)
+    return np.array(path, dtype=np.int64)
 
 
 def transfer_labels(ref_feats: np.ndarray, ref_labels: np.ndarray, target_feats: np.ndarray) -> np.ndarray:

@@ -146,6 +146,7 @@ class Compositor:
         self._mouths: dict[tuple, tuple[np.ndarray, int, int]] = {}
         self._rgba: dict[tuple, np.ndarray] = {}
         self._png: dict[tuple, bytes] = {}
+        self._stack_cache: dict[bool, tuple] = {}
 
     # -- states --
 
@@ -246,22 +247,48 @@ class Compositor:
             hit = self._mouths[sp.key] = (p, x, y)
         return hit
 
+    def _stacks(self, eyes_closed: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(below mouth, above mouth, both premultiplied, both as straight uint8) for one eye state.
+
+        Every state of one eye state differs only where the mouth is, so these are built once
+        and each new mouth is blended inside its own rectangle only.
+        """
+        hit = self._stack_cache.get(eyes_closed)
+        if hit is None:
+            cw, ch = self.character.canvas_size
+            below = np.zeros((ch, cw, 4), np.float32)
+            above = np.zeros((ch, cw, 4), np.float32)
+            dst = below
+            for layer, img, closed in self._layers:
+                if layer.is_mouth:
+                    dst = above
+                    continue
+                src = closed if eyes_closed and closed is not None else img
+                over(dst, src, layer.offset[0], layer.offset[1])
+            both = below * (1.0 - above[..., 3:4]) + above
+            hit = self._stack_cache[eyes_closed] = (below, above, both, unpremultiply(both))
+        return hit
+
     def _draw(self, sp: Sprite, eyes_closed: bool) -> np.ndarray:
-        cw, ch = self.character.canvas_size
-        canvas = np.zeros((ch, cw, 4), np.float32)
-        mouth_drawn = False
-        for layer, img, closed in self._layers:
-            if layer.is_mouth:
-                m, x, y = self._mouth(sp)
-                over(canvas, m, x, y)
-                mouth_drawn = True
-                continue
-            src = closed if eyes_closed and closed is not None else img
-            over(canvas, src, layer.offset[0], layer.offset[1])
-        if not mouth_drawn:
-            m, x, y = self._mouth(sp)
-            over(canvas, m, x, y)
-        return unpremultiply(resize_premultiplied(canvas, self.size))
+        below, above, both, both_u8 = self._stacks(eyes_closed)
+        m, x, y = self._mouth(sp)
+        H, W = below.shape[:2]
+        x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + m.shape[1], W), min(y + m.shape[0], H)
+        if self.size != (W, H):
+            canvas = both.copy()
+            if x0 < x1 and y0 < y1:
+                region = below[y0:y1, x0:x1].copy()
+                over(region, m, x - x0, y - y0)
+                a = above[y0:y1, x0:x1]
+                canvas[y0:y1, x0:x1] = region * (1.0 - a[..., 3:4]) + a
+            return unpremultiply(resize_premultiplied(canvas, self.size))
+        out = both_u8.copy()
+        if x0 < x1 and y0 < y1:
+            region = below[y0:y1, x0:x1].copy()
+            over(region, m, x - x0, y - y0)
+            a = above[y0:y1, x0:x1]
+            out[y0:y1, x0:x1] = unpremultiply(region * (1.0 - a[..., 3:4]) + a)
+        return out
 
 
 # --- rendering tracks ---------------------------------------------------------------------

@@ -22,7 +22,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 
 from . import __version__
-from .engine import EngineWorker, new_stream
+from .engine import EngineWorker
 from .protocol import (
     CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
@@ -58,6 +58,8 @@ class ServerConfig:
     # Load the model (and the default character) before accepting, so the first stream does
     # not pay for it.
     preload: bool = True
+    # Where engine rounds run: "thread" (in this process) or "process" (a child process).
+    engine: str = "thread"
 
     def check(self) -> None:
         """Refuse an unsafe configuration before binding anything."""
@@ -73,7 +75,7 @@ class Server:
         self.config = config
         self.limits = config.limits
         self.hub = Hub(config.limits)
-        self.worker = EngineWorker()
+        self.worker = EngineWorker(config.engine)
         self.render_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-render")
         self.export_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-export")
         self.export_lock = asyncio.Lock()
@@ -321,7 +323,7 @@ class _Publisher:
 
     async def _start(self, hello: Hello) -> None:
         try:
-            stream = await self.srv.worker.call(lambda: new_stream(hello.sample_rate, hello.fps, hello.mouth_set))
+            stream = await self.srv.worker.new_stream(hello.sample_rate, hello.fps, hello.mouth_set)
         except ValueError as e:
             code = {"rate": "unsupported_rate", "fps": "unsupported_fps", "mouth": "unsupported_mouth_set"}
             which = next((c for k, c in code.items() if k in str(e).lower()), "bad_hello")
@@ -716,8 +718,9 @@ async def _on_startup(app: web.Application) -> None:
     srv = app[SERVER]
     srv.worker.start()
     if srv.config.preload:
-        probe = await srv.worker.call(lambda: new_stream(48000, 24, "canonical"))
+        probe = await srv.worker.new_stream(48000, 24, "canonical")
         srv.lookahead_ms = float(probe.lookahead_ms)
+        srv.worker.close_job(srv.worker.job(probe, lambda frames: None, 48000))
         try:
             await srv.art(srv.default_character())
         except Exception as e:  # the visemes still stream; only OBS frames need the art

@@ -33,6 +33,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-watchers", type=int, default=None, help="watchers and OBS viewers per room")
     p.add_argument("--max-speed", type=float, default=None, metavar="X",
                    help="how many times real time a publisher may stream after a 5 s burst (default 8)")
+    p.add_argument("--engine", choices=["thread", "process"], default="thread",
+                   help="run the engine in a thread of the server or in a child process (default %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log each connection's errors")
     p.set_defaults(func=serve_command)
 
@@ -72,7 +74,7 @@ def serve_command(args: argparse.Namespace) -> int:
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
-                          default_character=args.character, limits=limits)
+                          default_character=args.character, limits=limits, engine=args.engine)
     try:
         config.check()
     except ValueError as e:
@@ -81,8 +83,6 @@ def serve_command(args: argparse.Namespace) -> int:
 
     async def main() -> None:
         import signal
-        if os.environ.get("L2D_SWITCH_MS"):
-            sys.setswitchinterval(float(os.environ["L2D_SWITCH_MS"]) / 1000)
         try:
             running = await start_server(config)
         except OSError as e:

@@ -1,32 +1,211 @@
 """The one place where the server calls the engine.
 
 Every stream's audio goes through ``EngineWorker``: publishers *feed* audio without waiting,
-and a single worker thread runs *rounds*. A round takes, for every stream, all the audio that
-arrived since its last round and pushes it in one call. So under light load each 20 ms message
-is processed at once (lowest latency), and under heavy load rounds get longer and each push
+and the worker runs *rounds*. A round takes, for every stream, all the audio that arrived
+since its last round and pushes it in one call. So under light load each 20 ms message is
+processed at once (lowest latency), and under heavy load rounds get longer and each push
 carries more audio, which costs much less per second of audio (the engine's cost is mostly per
-call), so the server slows down gracefully instead of falling behind without bound.
+call): the server slows down gracefully instead of falling behind without bound.
 
-The engine never runs on the event loop, and there is one executor hop per round rather than
-per message. A batched engine (one LSTM call for all streams of a round) slots in at
-``_run_round``: if ``live2d_sync.lipsync`` provides ``push_many(streams, samples)``, it is used.
+Where a round runs is a *backend*:
+
+- ``thread``: a worker thread of the server process. Simple; the engine's Python code then
+  shares the GIL with the event loop.
+- ``process``: a child process that holds every stream's engine state; a round is one message
+  each way over a pipe. The event loop keeps its own core and the engine gets the other.
+
+A batched engine (one LSTM call for all streams of a round) slots in at ``run_round``: if
+``live2d_sync.lipsync`` provides ``push_many(streams, blocks) -> list[list[Frame]]``, it is used.
 """
 from __future__ import annotations
 
 import asyncio
+import itertools
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
+BACKENDS = ("thread", "process")
+
+
+def new_stream(sample_rate: int, fps: float, mouth_set: str):
+    """A fresh engine stream (imported here so the server imports without loading the model)."""
+    from live2d_sync.lipsync import LipSync
+    fps_arg: float | int = int(fps) if float(fps).is_integer() else fps
+    return LipSync(sample_rate=sample_rate, fps=fps_arg, mouth_set=mouth_set)
+
+
+def _batched_push():
+    try:
+        from live2d_sync import lipsync
+        return getattr(lipsync, "push_many", None)
+    except ImportError:
+        return None
+
+
+def run_round(work: list[tuple[Any, np.ndarray | None, bool]], batched=None) -> list[tuple[Any, BaseException | None]]:
+    """[(stream, audio or None, flush)] -> [(frames, None) or (None, error)], one per entry.
+
+    One stream's failure is that stream's error only."""
+    results: list[tuple[Any, BaseException | None]] = [([], None)] * len(work)
+    pushes = [(i, s, x) for i, (s, x, _) in enumerate(work) if x is not None]
+    if batched is not None and len(pushes) > 1:
+        try:
+            outs = batched([s for _, s, _ in pushes], [x for _, _, x in pushes])
+            for (i, _, _), frames in zip(pushes, outs):
+                results[i] = (list(frames), None)
+            pushes = []
+        except Exception:
+            pass  # one call per stream instead, which isolates a failing stream
+    for i, s, x in pushes:
+        try:
+            results[i] = (s.push(x), None)
+        except Exception as e:
+            results[i] = (None, e)
+    for i, (s, _, flush) in enumerate(work):
+        if flush and results[i][1] is None:
+            try:
+                results[i] = (list(results[i][0]) + s.flush(), None)
+            except Exception as e:
+                results[i] = (None, e)
+    return results
+
+
+class ThreadBackend:
+    """Rounds on the worker thread, streams are engine objects in this process."""
+
+    name = "thread"
+
+    def __init__(self):
+        self._batched = _batched_push()
+
+    @property
+    def batched(self) -> bool:
+        return self._batched is not None
+
+    def new_stream(self, sample_rate: int, fps: float, mouth_set: str):
+        return new_stream(sample_rate, fps, mouth_set)
+
+    def round(self, work, drops) -> list:
+        return run_round(work, self._batched)
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class RemoteStream:
+    """A stream whose engine state lives in the engine process."""
+
+    id: int
+    sample_rate: int
+    lookahead_ms: float
+
+
+def _child_main(conn) -> None:
+    """The engine process: holds streams by id, runs what the server sends, one round at a time."""
+    batched = _batched_push()
+    streams: dict[int, Any] = {}
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = msg[0]
+        if kind == "new":
+            _, sid, rate, fps, mouth_set = msg
+            try:
+                s = new_stream(rate, fps, mouth_set)
+                streams[sid] = s
+                conn.send((float(s.lookahead_ms), None))
+            except Exception as e:
+                conn.send((None, e))
+        elif kind == "round":
+            _, work, drops = msg
+            for sid in drops:
+                streams.pop(sid, None)
+            present = [(i, streams[sid], x, flush) for i, (sid, x, flush) in enumerate(work) if sid in streams]
+            out: list = [(None, KeyError("the stream is gone from the engine process"))] * len(work)
+            for (i, _, _, _), r in zip(present, run_round([(st, x, f) for _, st, x, f in present], batched)):
+                out[i] = r
+            for (sid, _, flush), (_, exc) in zip(work, out):
+                if flush or exc is not None:
+                    streams.pop(sid, None)
+            try:
+                conn.send(out)
+            except Exception:  # an error that does not pickle: send its text instead
+                conn.send([(f, None if e is None else RuntimeError(f"{type(e).__name__}: {e}")) for f, e in out])
+        elif kind == "stop":
+            return
+
+
+class ProcessBackend:
+    """Rounds in a child process. Called only from the worker thread (one request at a time),
+    so the pipe needs no lock; a dead child is restarted and its streams fail."""
+
+    name = "process"
+
+    def __init__(self):
+        self._ids = itertools.count(1)
+        self._proc = None
+        self._conn = None
+        self._lock = threading.Lock()
+        self.batched = _batched_push() is not None
+
+    def _ensure(self):
+        if self._proc is not None and self._proc.is_alive():
+            return
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")  # never fork a process that runs an event loop and threads
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_child_main, args=(child,), name="live2d-engine", daemon=True)
+        self._proc.start()
+        child.close()
+        self._conn = parent
+
+    def _ask(self, msg):
+        with self._lock:
+            self._ensure()
+            try:
+                self._conn.send(msg)
+                return self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as e:
+                self._proc = None
+                raise RuntimeError(f"the engine process died ({e}); its streams are lost") from None
+
+    def new_stream(self, sample_rate: int, fps: float, mouth_set: str) -> RemoteStream:
+        sid = next(self._ids)
+        lookahead, exc = self._ask(("new", sid, sample_rate, fps, mouth_set))
+        if exc is not None:
+            raise exc
+        return RemoteStream(sid, sample_rate, lookahead)
+
+    def round(self, work, drops) -> list:
+        return self._ask(("round", [(s.id, x, f) for s, x, f in work], [s.id for s in drops]))
+
+    def close(self) -> None:
+        with self._lock:
+            if self._proc is not None and self._proc.is_alive():
+                try:
+                    self._conn.send(("stop",))
+                except Exception:
+                    pass
+                self._proc.join(5)
+                if self._proc.is_alive():
+                    self._proc.kill()
+            self._proc = None
+
 
 class StreamJob:
-    """One stream's place in the worker: its engine object, audio waiting for a round, and
+    """One stream's place in the worker: its engine stream, audio waiting for a round, and
     where its frames go (``on_frames`` runs on the event loop, in order)."""
 
-    def __init__(self, stream: Any, on_frames: Callable[[list], None], max_round_samples: int):
+    def __init__(self, stream: Any, on_frames: Callable[[Any], None], max_round_samples: int):
         self.stream = stream
         self.on_frames = on_frames
         self.max_round_samples = max_round_samples
@@ -37,10 +216,10 @@ class StreamJob:
         self.closed = False
         self.drained = asyncio.Event()
         self.drained.set()
-        self.fed_s: deque[float] = deque()  # perf_counter of each fed block, for queue-wait stats
+        self.fed_s: deque[float] = deque()  # when each waiting block arrived, for queue-wait stats
 
     def take(self) -> np.ndarray | None:
-        """Up to max_round_samples of pending audio (None if there is none)."""
+        """Up to max_round_samples of waiting audio (None if there is none)."""
         if not self.pending:
             return None
         out, n = [], 0
@@ -57,15 +236,17 @@ class StreamJob:
 
 
 class EngineWorker:
-    def __init__(self, executor: ThreadPoolExecutor | None = None, history: int = 4096):
-        self._executor = executor or ThreadPoolExecutor(1, thread_name_prefix="live2d-engine")
-        self._own_executor = executor is None
+    def __init__(self, backend: str = "thread", history: int = 4096):
+        if backend not in BACKENDS:
+            raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        self.backend = ProcessBackend() if backend == "process" else ThreadBackend()
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-engine")
         self._jobs: set[StreamJob] = set()      # jobs with audio or a flush waiting
-        self._calls: list[tuple[Callable[[], Any], asyncio.Future]] = []
+        self._calls: list[tuple[tuple, asyncio.Future]] = []
+        self._drops: list[Any] = []             # streams to forget in the next round
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._batched = None
         # For /v1/stats and the benchmarks.
         self.rounds = 0
         self.pushes = 0
@@ -79,11 +260,6 @@ class EngineWorker:
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
         self._task = self._loop.create_task(self._run(), name="engine-worker")
-        try:
-            from live2d_sync import lipsync
-            self._batched = getattr(lipsync, "push_many", None)
-        except ImportError:
-            self._batched = None
 
     async def close(self) -> None:
         if self._task is not None:
@@ -99,11 +275,18 @@ class EngineWorker:
         for _, fut in self._calls:
             if not fut.done():
                 fut.set_exception(RuntimeError("engine worker closed"))
-        if self._own_executor:
-            self._executor.shutdown(wait=False, cancel_futures=True)
+        await asyncio.get_running_loop().run_in_executor(self._executor, self.backend.close)
+        self._executor.shutdown(wait=False, cancel_futures=True)
 
     # --- the API the drivers use ---------------------------------------------------------------
-    def job(self, stream: Any, on_frames: Callable[[list], None], sample_rate: int,
+    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str):
+        """A new engine stream (``.lookahead_ms``, ``.sample_rate``); ValueError if refused."""
+        fut = self._loop.create_future()
+        self._calls.append(((sample_rate, fps, mouth_set), fut))
+        self._wake.set()
+        return await fut
+
+    def job(self, stream: Any, on_frames: Callable[[Any], None], sample_rate: int,
             max_round_ms: float = 250.0) -> StreamJob:
         return StreamJob(stream, on_frames, max(1, int(sample_rate * max_round_ms / 1000)))
 
@@ -131,27 +314,34 @@ class EngineWorker:
         await job.flush_future
 
     def close_job(self, job: StreamJob) -> None:
-        """The stream is gone (disconnect): drop its audio, deliver nothing more."""
-        job.closed = True
+        """The stream is over or gone: drop its audio, deliver nothing more, free its state."""
+        if not job.closed:
+            job.closed = True
+            self._drops.append(job.stream)
         job.pending.clear()
         job.pending_samples = 0
         self._jobs.discard(job)
         job.drained.set()
 
-    async def call(self, fn: Callable[[], Any]) -> Any:
-        """Other engine work (creating a stream) in the same thread, between rounds."""
-        fut = self._loop.create_future()
-        self._calls.append((fn, fut))
-        self._wake.set()
-        return await fut
-
     # --- rounds ---------------------------------------------------------------------------------
+    def _thread_round(self, calls, work, drops):
+        call_results = []
+        for args, _ in calls:
+            try:
+                call_results.append((self.backend.new_stream(*args), None))
+            except Exception as e:
+                call_results.append((None, e))
+        if not work and not drops:
+            return call_results, []
+        return call_results, self.backend.round(work, drops)
+
     async def _run(self) -> None:
         assert self._wake is not None and self._loop is not None
         while True:
             await self._wake.wait()
             self._wake.clear()
             calls, self._calls = self._calls, []
+            drops, self._drops = self._drops, []
             work = []
             now = time.perf_counter()
             for job in list(self._jobs):
@@ -169,12 +359,12 @@ class EngineWorker:
                 work.append((job, x, flush))
                 if not job.pending and not flush:
                     self._jobs.discard(job)
-            if not work and not calls:
+            if not work and not calls and not drops:
                 continue
             t0 = time.perf_counter()
             try:
                 call_results, results = await self._loop.run_in_executor(
-                    self._executor, self._run_round, calls, [(j.stream, x, f) for j, x, f in work], self._batched)
+                    self._executor, self._thread_round, calls, [(j.stream, x, f) for j, x, f in work], drops)
             except Exception as e:  # the round itself failed: everyone in it learns why
                 call_results = [(None, e)] * len(calls)
                 results = [(None, e)] * len(work)
@@ -185,12 +375,12 @@ class EngineWorker:
                 self.busy_s += t1 - t0
                 self.round_ms.append(1000 * (t1 - t0))
                 self.round_size.append(len(work))
-            for (fn, fut), (value, exc) in zip(calls, call_results):
+            for (_, fut), (value, exc) in zip(calls, call_results):
                 if not fut.done():
                     fut.set_exception(exc) if exc is not None else fut.set_result(value)
             for (job, x, flush), (frames, exc) in zip(work, results):
-                if x is not None and job.stream is not None:
-                    self.push_ms_audio.append(1000.0 * len(x) / max(1, getattr(job.stream, "sample_rate", 1)))
+                if x is not None:
+                    self.push_ms_audio.append(1000.0 * len(x) / max(1, job.stream.sample_rate))
                 if job.closed:
                     continue
                 if exc is not None:
@@ -208,47 +398,16 @@ class EngineWorker:
                     self._jobs.discard(job)
                 if not job.pending:
                     job.drained.set()
-            if self._jobs:
+            if self._jobs or self._calls or self._drops:
                 self._wake.set()  # audio arrived during the round, or a long backlog
-
-    @staticmethod
-    def _run_round(calls, work, batched):
-        # The worker thread. One stream's failure is that stream's error only.
-        call_results = []
-        for fn, _ in calls:
-            try:
-                call_results.append((fn(), None))
-            except Exception as e:
-                call_results.append((None, e))
-        results: list[tuple[Any, BaseException | None]] = [(None, None)] * len(work)
-        pushes = [(i, s, x) for i, (s, x, _) in enumerate(work) if x is not None]
-        if batched is not None and len(pushes) > 1:
-            try:
-                outs = batched([s for _, s, _ in pushes], [x for _, _, x in pushes])
-                for (i, _, _), frames in zip(pushes, outs):
-                    results[i] = (list(frames), None)
-                pushes = []
-            except Exception:
-                pass  # fall back to one call per stream, which isolates the failing one
-        for i, s, x in pushes:
-            try:
-                results[i] = (s.push(x), None)
-            except Exception as e:
-                results[i] = (None, e)
-        for i, (s, _, flush) in enumerate(work):
-            if flush and results[i][1] is None:
-                try:
-                    results[i] = ((results[i][0] or []) + s.flush(), None)
-                except Exception as e:
-                    results[i] = (None, e)
-        return call_results, results
 
     def stats(self) -> dict[str, Any]:
         def pct(values, q):
             return round(float(np.percentile(np.asarray(values), q)), 3) if values else None
         return {
+            "backend": self.backend.name, "batched": bool(self.backend.batched),
             "rounds": self.rounds, "pushes": self.pushes, "busy_s": round(self.busy_s, 3),
-            "batched": self._batched is not None, "streams_waiting": len(self._jobs),
+            "streams_waiting": len(self._jobs),
             "round_ms_p50": pct(self.round_ms, 50), "round_ms_p95": pct(self.round_ms, 95),
             "round_ms_p99": pct(self.round_ms, 99),
             "queue_wait_ms_p50": pct(self.wait_ms, 50), "queue_wait_ms_p95": pct(self.wait_ms, 95),
@@ -256,10 +415,3 @@ class EngineWorker:
             "round_size_mean": round(float(np.mean(self.round_size)), 2) if self.round_size else None,
             "round_size_max": max(self.round_size) if self.round_size else None,
         }
-
-
-def new_stream(sample_rate: int, fps: float, mouth_set: str):
-    """A fresh engine stream (imported here so the server module imports without the model)."""
-    from live2d_sync.lipsync import LipSync
-    fps_arg: float | int = int(fps) if float(fps).is_integer() else fps
-    return LipSync(sample_rate=sample_rate, fps=fps_arg, mouth_set=mouth_set)

@@ -301,7 +301,8 @@ def ready_message(hello: Hello, lookahead_ms: float, visemes: Iterable[str], roo
     return {
         "type": "ready", "protocol": PROTOCOL_VERSION, "room": room,
         "sample_rate": hello.sample_rate, "format": hello.format, "channels": hello.channels,
-        "fps": hello.fps, "mouth_set": hello.mouth_set, "visemes": list(visemes),
+        "fps": int(hello.fps) if float(hello.fps).is_integer() else hello.fps,
+        "mouth_set": hello.mouth_set, "visemes": list(visemes),
         "lookahead_ms": float(lookahead_ms),
     }
 

@@ -144,11 +144,33 @@ class ServerProcess:
         from .app import rss_bytes
         return rss_bytes(self.pid)
 
-    def cpu_s(self) -> float:
-        """User + system CPU seconds the server has used."""
+    def cpu_s(self, pid: int | None = None) -> float:
+        """User + system CPU seconds the server (or one of its children) has used."""
         import os
-        fields = open(f"/proc/{self.pid}/stat").read().rsplit(")", 1)[1].split()
+        try:
+            fields = open(f"/proc/{pid or self.pid}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            return 0.0
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    def children_cpu_s(self) -> float:
+        """CPU of the server's live children (the engine process)."""
+        return sum(self.cpu_s(c) for c in _children(self.pid))
+
+    def children_rss_bytes(self) -> int:
+        from .app import rss_bytes
+        return sum(rss_bytes(c) or 0 for c in _children(self.pid))
+
+
+def _children(pid: int) -> list[int]:
+    import glob
+    out = []
+    for path in glob.glob(f"/proc/{pid}/task/*/children"):  # a child belongs to the thread that started it
+        try:
+            out += [int(c) for c in open(path).read().split()]
+        except OSError:
+            pass
+    return out
 
 
 def _free_port() -> int:

@@ -90,6 +90,26 @@ def test_scaled_output_keeps_edges_clean(glass):
     assert has.any() and (right[has][:, 2] == 255).all() and (right[has][:, :2] == 0).all()
 
 
+@pytest.mark.parametrize("name", ["mochi", "nova"])
+def test_compose_equals_stacking_every_layer_in_order(name):
+    """Composing only the mouth's rectangle over cached stacks must give the full stack."""
+    from live2d_sync.render import over, premultiply, unpremultiply
+    c = load_character(name)
+    comp = Compositor(c)
+    for v, closed in (("Ah", False), ("W-Oo", True), ("M", False)):
+        acc = np.zeros((c.canvas_size[1], c.canvas_size[0], 4), np.float32)
+        for layer in c.layers:
+            if layer.is_mouth:
+                sp = c.resolve(v)
+                h, w = sp.image.shape[:2]
+                over(acc, premultiply(sp.image), round(c.mouth_anchor[0] - w / 2), round(c.mouth_anchor[1] - h / 2))
+            else:
+                img = layer.closed_image if closed and layer.closed_image is not None else layer.image
+                over(acc, premultiply(img, layer.opacity), *layer.offset)
+        diff = np.abs(unpremultiply(acc).astype(int) - comp.compose(v, closed).astype(int))
+        assert diff.max() <= 1, (v, closed, diff.max())
+
+
 def test_states_are_cached_and_names_of_every_set_share_a_state():
     comp = Compositor(load_character("mochi"))
     a = comp.compose("Ah")

@@ -497,3 +497,48 @@ def test_serve_refuses_public_address_without_token():
                          capture_output=True, text=True, timeout=60, cwd=ROOT,
                          env={k: v for k, v in os.environ.items() if k != "LIVE2D_SYNC_TOKEN"})
     assert out.returncode == 2 and "--token" in out.stderr
+
+
+# --- the engine in a child process -------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def srv_process():
+    with ServerThread(ServerConfig(port=0, engine="process")) as s:
+        yield s
+
+
+def test_process_engine_frames_equal_export(srv_process):
+    """With the engine in a child process, concurrent streams still get exactly the export's frames."""
+    rate, chunks = pcm16_chunks(CLIP)
+    hello = {"type": "hello", "sample_rate": rate}
+
+    async def go():
+        return await asyncio.gather(*(publish(f"{srv_process.ws_url}/v1/stream?room=proc{i}", hello, chunks)
+                                      for i in range(4)))
+    want = expected_frames()
+    for _, events in run(go()):
+        assert [as_export_entry(e) for e in visemes(events)] == want
+    stats = json.loads(http(srv_process, "/v1/stats")[2])
+    assert stats["engine"]["backend"] == "process"
+
+
+def test_process_engine_refusal_and_disconnect(srv_process):
+    """The child process reports the engine's refusals, and a vanished stream does not disturb the next."""
+    rate, chunks = pcm16_chunks(CLIP)
+
+    async def go():
+        async with connect(f"{srv_process.ws_url}/v1/stream?room=pfps") as ws:
+            await ws.send(json.dumps({"type": "hello", "sample_rate": rate, "fps": 25}))
+            refused = await recv_json(ws)
+        ws = await connect(f"{srv_process.ws_url}/v1/stream?room=pgone")
+        await ws.send(json.dumps({"type": "hello", "sample_rate": rate}))
+        await recv_json(ws)
+        for c in chunks[:30]:
+            await ws.send(c)
+        ws.transport.abort()
+        _, events = await publish(f"{srv_process.ws_url}/v1/stream?room=pgone", {"type": "hello", "sample_rate": rate},
+                                  chunks)
+        return refused, events
+    refused, events = run(go())
+    assert refused["code"] == "unsupported_fps"
+    assert [as_export_entry(e) for e in visemes(events)] == expected_frames()
