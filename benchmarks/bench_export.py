@@ -41,6 +41,8 @@ def main():
     ap.add_argument("--minutes", type=float, default=10)
     ap.add_argument("--real-dev", default=str(HERE.parents[1] / "shared" / "data" / "real_dev"))
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--memory-minutes", type=float, nargs="*", default=[10, 60],
+                    help="also report the export process's peak memory for files this long")
     a = ap.parse_args()
     audio = speech(Path(a.real_dev), a.minutes)
     seconds = len(audio) / 16000
@@ -60,6 +62,20 @@ def main():
             cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q"]
             cpu = min(child_cpu(cmd)[0] for _ in range(a.repeat))
             print(f"| {fmt} | {cpu:.2f} | {seconds / cpu:.0f} | {cpu - startup:.2f} | {seconds / (cpu - startup):.0f} |")
+
+        print("\n| audio length | peak RSS of `export` (json) |")
+        print("|---|---|")
+        for minutes in a.memory_minutes:
+            long_wav = Path(tmp) / f"long{minutes}.wav"
+            with sf.SoundFile(long_wav, "w", 16000, 1, subtype="PCM_16") as f:
+                for _ in range(int(np.ceil(minutes * 60 / seconds))):
+                    f.write(audio)
+            code = ("import resource, sys; from live2d_sync.cli import main; main(sys.argv[1:]); "
+                    "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            r = subprocess.run([sys.executable, "-c", code, "export", str(long_wav), "-o", str(Path(tmp) / "l.json"),
+                                "-q"], check=True, capture_output=True, text=True)
+            print(f"| {minutes:g} min | {int(r.stdout.split()[-1]) / 1024:.0f} MB |")
+            long_wav.unlink()
 
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         from live2d_sync.audio import load_audio

@@ -123,7 +123,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--url", default=None, help="a running server (default: start one)")
     ap.add_argument("--seconds", type=float, default=30.0)
-    ap.add_argument("--rate", type=int, default=48000, help="stream sample rate (a browser's is 48000)")
+    ap.add_argument("--rate", type=int, default=16000,
+                    help="stream sample rate (the mic page sends 16000; a browser's native rate is 48000)")
     ap.add_argument("--chunk-ms", type=float, default=20.0)
     args = ap.parse_args(argv)
 

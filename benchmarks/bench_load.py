@@ -172,7 +172,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", default="25,50,100,150,200,300,400,500", help="comma-separated stream counts")
     ap.add_argument("--seconds", type=float, default=20.0, help="audio per stream")
-    ap.add_argument("--rate", type=int, default=48000)
+    ap.add_argument("--rate", type=int, default=16000, help="stream rate (the mic page sends 16000)")
     ap.add_argument("--chunk-ms", type=float, default=20.0)
     ap.add_argument("--all", action="store_true", help="go on after a failing N")
     ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")

@@ -47,6 +47,7 @@ class TrainConfig:
     class_weight_power: float = 0.5
     augment_prob: float = 0.85
     speed_range: tuple[float, float] = (0.88, 1.14)
+    stream_start_prob: float = 0.25
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -103,7 +104,9 @@ class _Examples:
         feats = compute_features(audio, fc)
         labels = _labels(segs, len(feats), fc, factor)
         if len(feats) > cfg.seq_hops:
-            start = int(rng.integers(len(feats) - cfg.seq_hops + 1))
+            # Some sequences keep the stream's true start (the window's zero padding, a fresh
+            # state in silence), which a live stream always begins with.
+            start = 0 if rng.random() < cfg.stream_start_prob else int(rng.integers(len(feats) - cfg.seq_hops + 1))
             feats, labels = feats[start:start + cfg.seq_hops], labels[start:start + cfg.seq_hops]
         elif len(feats) < cfg.seq_hops:
             pad = cfg.seq_hops - len(feats)
@@ -231,8 +234,13 @@ def export_onnx(model, cfg: TrainConfig, path: str | Path, name: str, training: 
 
 
 def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = TrainConfig(),
-          name: str | None = None, log=print, checkpoint: str | Path | None = None) -> dict:
-    """Train on the corpus folders and write the ONNX model to ``out``; returns a report."""
+          name: str | None = None, log=print, checkpoint: str | Path | None = None,
+          init: str | Path | None = None) -> dict:
+    """Train on the corpus folders and write the ONNX model to ``out``; returns a report.
+
+    ``checkpoint``: where to save the torch weights after each epoch; ``init``: a checkpoint to
+    start from (fine-tuning: same architecture, its normalisation statistics are kept).
+    """
     import torch
 
     t0 = time.time()
@@ -258,6 +266,12 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     val = _clean_set(val_ids or corpora, val_ids or corpora, cfg.features, 200, cfg.seed + 1)
 
     model = _torch_model(cfg, mean, std)
+    previous = None
+    if init:
+        ck = torch.load(str(init), map_location="cpu")
+        model.load_state_dict(ck["state"])
+        previous = ck.get("report")
+        log(f"initialised from {init}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total_steps = cfg.epochs * cfg.steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -288,13 +302,17 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         history.append(dict(epoch=epoch + 1, loss=float(np.mean(losses)), **scores,
                             seconds=round(time.time() - te, 1)))
         log(json.dumps(history[-1]))
+        best = scores
         if checkpoint:
             torch.save({"state": model.state_dict(), "cfg": asdict(cfg), "epoch": epoch + 1}, checkpoint)
-        best = scores
     elapsed = time.time() - t0
     report = dict(corpus=[str(c) for c in corpus_dirs], hours=round(hours, 2), utterances=len(corpora),
                   epochs=cfg.epochs, steps=total_steps, wall_s=round(elapsed), final=best, history=history,
-                  created=time.strftime("%Y-%m-%d"))
+                  created=time.strftime("%Y-%m-%d"), init=str(init) if init else None,
+                  previous=previous)
+    if checkpoint:
+        torch.save({"state": model.state_dict(), "cfg": asdict(cfg), "epoch": cfg.epochs,
+                    "report": {k: v for k, v in report.items() if k != "previous"}}, checkpoint)
     export_onnx(model, cfg, out, name or Path(out).stem, report)
     log(f"wrote {out} in {elapsed / 60:.1f} min")
     return report

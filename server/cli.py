@@ -52,7 +52,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--mouth-set", default=None, choices=["canonical", "rhubarb", "preston-blair"])
     s.add_argument("--fps", type=float, default=None)
     s.add_argument("--device", default=None, help="sounddevice input device (name or index)")
-    s.add_argument("--rate", type=int, default=None, help="microphone sample rate (default: the device's)")
+    s.add_argument("--rate", type=int, default=None, help="microphone sample rate (default 16000 if the device takes it, else its own)")
     s.add_argument("--json", action="store_true", help="print every event as a JSON line")
     s.set_defaults(func=stream_command)
 

@@ -256,7 +256,12 @@ async def stream_mic(base_url: str, room: str, *, token: str | None = None, samp
         raise StreamError("no_microphone", f"no microphone to record from ({e}); pick one with --device "
                           "(`python -m sounddevice` lists them) or stream a file with --file") from None
     if sample_rate is None:
-        sample_rate = int(info["default_samplerate"])
+        # 16 kHz is the engine's rate: no resampling on the server (which buffers ~25 ms).
+        try:
+            sd.check_input_settings(device, channels=1, dtype="int16", samplerate=16000)
+            sample_rate = 16000
+        except Exception:
+            sample_rate = int(info["default_samplerate"])
     stop = stop or asyncio.Event()
     url = ws_url(base_url, "/v1/stream", room, token)
     return await publish(url, _mic_chunks(sample_rate, chunk_ms, device, stop), sample_rate, "pcm16", 1, **kw)

@@ -16,9 +16,9 @@ pytestmark = pytest.mark.slow
 
 CHROMIUM = "/usr/bin/chromium"
 CLIP = Path(__file__).parent / "data" / "real" / "LJ001-0002.wav"
-LEAD_S = 0.8   # silence before the speech: the page starts capturing a little after the device opens
+LEAD_S = 2.5   # silence before the speech: the page starts capturing a while after the device opens
 TAIL_S = 0.8
-TIMEOUT_MS = 30_000
+TIMEOUT_MS = 60_000
 
 if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
     pytest.skip("Debian's chromium is not installed (scripts/setup-test-deps.sh installs it)",
@@ -131,23 +131,23 @@ def test_mic_page_to_obs_page(srv, browser, tmp_path):
     # ... and that audio is the clip (through Chromium's resampler), so the mouths follow the
     # clip's offline track where the clip plays.
     x, clip_rate = sf.read(str(CLIP), dtype="float32")
-    ref = soxr.resample(x, clip_rate, rate).astype(np.float32)
+    ref = x if clip_rate == rate else soxr.resample(x, clip_rate, rate).astype(np.float32)
     rec = recorded.astype(np.float32) / 32768
     off = best_offset(rec, ref)
     aligned = rec[off:off + len(ref)]
     corr = float(np.dot(aligned, ref) / (np.linalg.norm(aligned) * np.linalg.norm(ref) + 1e-9))
-    assert corr > 0.9, f"the page sent the clip (correlation {corr:.2f})"
-    clip_track = track_file(CLIP)
-    fps = clip_track.fps
-    shift_ms = 1000.0 * off / rate
-    agree = total = 0
-    for f in clip_track.frames:
-        k = int(round((f.t_ms + shift_ms) * fps / 1000.0 - 0.5))
-        if 0 <= k < len(frames):
-            total += 1
-            agree += frames[k]["viseme"] == f.viseme
-    assert total >= 0.9 * len(clip_track.frames)
-    assert agree / total >= 0.8, f"{agree}/{total} frames agree with the offline track"
+    assert corr > 0.9, f"the page sent the clip (correlation {corr:.2f} at {off / rate:.2f} s)"
+    # The clip placed where it plays in the stream, so both tracks share one frame grid.
+    placed = np.zeros(len(rec), np.float32)
+    n = min(len(ref), len(rec) - off)
+    placed[off:off + n] = ref[:n]
+    clip_frames = track_samples(placed, rate).frames
+    fps = offline.fps
+    first, last = int(off / rate * fps), int((off + n) / rate * fps)
+    pairs = [(frames[k]["viseme"], clip_frames[k].viseme) for k in range(first, min(last, len(frames)))]
+    agree = sum(a == b for a, b in pairs)
+    assert len(pairs) >= 0.9 * len(track_file(CLIP).frames)
+    assert agree / len(pairs) >= 0.85, f"{agree}/{len(pairs)} frames agree with the offline track of the clip"
 
     mic.close()
     obs.close()

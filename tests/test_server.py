@@ -357,6 +357,20 @@ def test_info(srv):
     assert info["default_character"] in info["characters"]
 
 
+def test_stats_and_character(srv):
+    """/v1/stats reports the engine and memory; /v1/characters/NAME the character's size."""
+    status, _, body = http(srv, "/v1/stats")
+    st = json.loads(body)
+    assert status == 200 and st["engine"]["backend"] == "thread" and st["rss_bytes"] > 0
+    status, _, body = http(srv, "/v1/info")
+    name = json.loads(body)["default_character"]
+    status, _, body = http(srv, f"/v1/characters/{name}")
+    ch = json.loads(body)
+    assert status == 200 and ch["name"] == name and ch["width"] > 0
+    status, _, body = http(srv, "/v1/characters/nobody-here")
+    assert status == 404 and json.loads(body)["code"] == "unknown_character"
+
+
 # --- OBS frames -------------------------------------------------------------------------------
 
 async def obs_session(url, until_end=True, max_msgs=5000):
