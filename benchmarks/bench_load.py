@@ -141,6 +141,9 @@ async def run_load(url: str, n: int, audio: np.ndarray, rate: int, chunk_ms: flo
         except asyncio.TimeoutError:
             pass
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+        import urllib.request
+        with urllib.request.urlopen("http" + url[2:] + "/v1/stats", timeout=10) as resp:
+            engine = json.loads(resp.read())["engine"]
         wall = time.perf_counter() - wall0
         client_cpu = (cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime) / wall
         peak_rss = max(peak_rss, rss_probe() or 0)
@@ -165,7 +168,7 @@ async def run_load(url: str, n: int, audio: np.ndarray, rate: int, chunk_ms: flo
     lat = np.asarray(lat)
     return {"n": n, "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)),
             "p99": float(np.percentile(lat, 99)), "lost": int(lost), "errors": errors,
-            "rss_mb": peak_rss / 2 ** 20, "client_cpu": client_cpu, "frames": int(len(lat))}
+            "rss_mb": peak_rss / 2 ** 20, "client_cpu": client_cpu, "frames": int(len(lat)), "engine": engine}
 
 
 def main(argv=None) -> int:
@@ -186,8 +189,10 @@ def main(argv=None) -> int:
     print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
           f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
     print()
-    print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU | client CPU | pass |")
-    print("|-----|--------|--------|--------|-------------|--------|---------------|------------|------------|------|")
+    print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU | client CPU "
+          "| streams/round | audio/push ms | pass |")
+    print("|-----|--------|--------|--------|-------------|--------|---------------|------------|------------|"
+          "---------------|---------------|------|")
     best = None
     for n in ns:
         extra = ["--engine", args.engine] if args.engine else []
@@ -201,7 +206,8 @@ def main(argv=None) -> int:
         rows.append(r)
         print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "
               f"{r['errors']:6d} | {r['rss_mb']:13.0f} | {100 * r['server_cpu']:9.0f}% | "
-              f"{100 * r['client_cpu']:9.0f}% | {'yes' if ok else 'NO':>4} |", flush=True)
+              f"{100 * r['client_cpu']:9.0f}% | {r['engine']['round_size_mean']:13} | "
+              f"{r['engine']['push_audio_ms_p50']:13} | {'yes' if ok else 'NO':>4} |", flush=True)
         if ok:
             best = r
         elif not args.all:

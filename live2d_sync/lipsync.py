@@ -188,37 +188,33 @@ class LipSync:
         self._peak_db = peak
         return np.clip(1.0 + out / INTENSITY_RANGE_DB, 0.0, 1.0).astype(np.float32)
 
+    def _hop_of(self, k: np.ndarray | int):
+        """The hop an output frame shows: the one its centre falls in."""
+        return (np.asarray(k) + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
+
     def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
-        """Output frames whose hop is final (all remaining ones, up to the total, at the end)."""
-        hop_ms = self.features_cfg.hop_ms
-        # Frame k shows the hop its centre falls in.
-        k_end = self._frames_out
-        limit = n_frames_total if n_frames_total is not None else 10 ** 12
-        while k_end < limit:
-            h = int(((k_end + 0.5) * 1000.0 / self.fps) // hop_ms)
-            if h >= self._hops_final:
-                if n_frames_total is None:
-                    break
-                h = self._hops_final - 1   # a resampling rounding at the very end
-            k_end += 1
+        """Output frames whose hop is final (at the end: every remaining frame up to the total)."""
+        if n_frames_total is None:
+            k_end = self._frames_out
+            while self._hop_of(k_end) < self._hops_final:
+                k_end += 1
+        else:
+            k_end = max(self._frames_out, n_frames_total)
         k = np.arange(self._frames_out, k_end)
         if not len(k):
             return FrameBlock.empty(self._frames_out)
-        hops = np.minimum(((k + 0.5) * 1000.0 / self.fps // hop_ms).astype(np.int64), self._hops_final - 1)
-        rel = hops - self._final_start
-        labels = self._final_labels[rel]
-        probs = self._final_probs[rel]
-        intensity = self._final_intensity[rel]
-        labels = self._hold.push(labels, labels == self._closed_index)
+        # At the very end resampling can leave a frame centre just past the last hop.
+        rel = np.minimum(self._hop_of(k).astype(np.int64), self._hops_final - 1) - self._final_start
+        labels = self._hold.push(self._final_labels[rel], self._final_labels[rel] == self._closed_index)
+        block = FrameBlock(int(k[0]), labels, self._final_probs[rel], self._final_intensity[rel])
         self._frames_out = k_end
-        # Keep only hops later frames can still use.
-        next_hop = int(((k_end + 0.5) * 1000.0 / self.fps) // hop_ms)
-        drop = max(0, min(next_hop, self._hops_final) - self._final_start)
+        # Keep only the hops later frames can still show.
+        drop = max(0, min(int(self._hop_of(k_end)), self._hops_final) - self._final_start)
         self._final_labels = self._final_labels[drop:]
         self._final_probs = self._final_probs[drop:]
         self._final_intensity = self._final_intensity[drop:]
         self._final_start += drop
-        return FrameBlock(int(k[0]), labels, probs, intensity)
+        return block
 
     # --- public ------------------------------------------------------------------------------
 

@@ -14,8 +14,9 @@ Where a round runs is a *backend*:
 - ``process``: a child process that holds every stream's engine state; a round is one message
   each way over a pipe. The event loop keeps its own core and the engine gets the other.
 
-A batched engine (one LSTM call for all streams of a round) slots in at ``run_round``: if
-``live2d_sync.lipsync`` provides ``push_many(streams, blocks) -> list[list[Frame]]``, it is used.
+Streams of a round are pushed together with the engine's ``push_many([(stream, samples)])``,
+which runs their LSTM steps as one batched call per time step (falling back to one ``push``
+per stream where the engine has no ``push_many``).
 """
 from __future__ import annotations
 
@@ -56,12 +57,15 @@ def run_round(work: list[tuple[Any, np.ndarray | None, bool]], batched=None) -> 
     pushes = [(i, s, x) for i, (s, x, _) in enumerate(work) if x is not None]
     if batched is not None and len(pushes) > 1:
         try:
-            outs = batched([s for _, s, _ in pushes], [x for _, _, x in pushes])
+            outs = batched([(s, x) for _, s, x in pushes])
             for (i, _, _), frames in zip(pushes, outs):
                 results[i] = (list(frames), None)
-            pushes = []
-        except Exception:
-            pass  # one call per stream instead, which isolates a failing stream
+        except Exception as e:
+            # Streams may have advanced part-way, so none of them can be retried alone; audio
+            # that passed the protocol's checks does not get here short of an engine bug.
+            for i, _, _ in pushes:
+                results[i] = (None, e)
+        pushes = []
     for i, s, x in pushes:
         try:
             results[i] = (s.push(x), None)

@@ -59,6 +59,25 @@ def browser(fake_wav):
         b.close()
 
 
+def wait(page, expr, what):
+    """page.wait_for_function, failing with what the page showed and logged."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+    try:
+        page.wait_for_function(expr, timeout=TIMEOUT_MS)
+    except PlaywrightTimeout:
+        status = page.evaluate("(document.getElementById('status') || {}).textContent || ''")
+        raise AssertionError(f"timed out waiting for {what}; page status {status!r}; "
+                             f"console: {getattr(page, 'log', [])[-20:]}") from None
+
+
+def new_page(browser, **kw):
+    page = browser.new_page(**kw)
+    page.log = []
+    page.on("console", lambda m: page.log.append(f"{m.type}: {m.text}"))
+    page.on("pageerror", lambda e: page.log.append(f"error: {e}"))
+    return page
+
+
 def best_offset(recorded, reference):
     """Sample offset of reference inside recorded, by cross-correlation of envelopes then samples."""
     from scipy.signal import fftconvolve
@@ -73,17 +92,16 @@ def test_mic_page_to_obs_page(srv, browser, tmp_path):
     from live2d_sync.lipsync import track_file, track_samples
 
     room = "browser"
-    obs = browser.new_page(viewport={"width": 900, "height": 900})
+    obs = new_page(browser, viewport={"width": 900, "height": 900})
     obs.goto(f"{srv.http_url}/obs?room={room}")
-    obs.wait_for_function("window.obs && window.obs.state.connected && window.obs.state.frames > 0",
-                          timeout=TIMEOUT_MS)
+    wait(obs, "window.obs && window.obs.state.connected && window.obs.state.frames > 0", "the OBS page's first frame")
     stage = obs.evaluate("window.obs.state.stage")
 
-    mic = browser.new_page()
+    mic = new_page(browser)
     mic.goto(f"{srv.http_url}/mic?room={room}&record=1")
-    mic.wait_for_function("window.L2D !== undefined && window.view !== undefined", timeout=TIMEOUT_MS)
+    wait(mic, "window.L2D !== undefined && window.view !== undefined", "the mic page's scripts")
     mic.click("#start")
-    mic.wait_for_function("window.mic.ready !== null", timeout=TIMEOUT_MS)
+    wait(mic, "window.mic.ready !== null", "the stream's ready")
     rate = mic.evaluate("window.mic.ready.sample_rate")
 
     # Sample the OBS canvas while the clip plays.
@@ -93,7 +111,7 @@ def test_mic_page_to_obs_page(srv, browser, tmp_path):
         snapshots.add(obs.evaluate("document.getElementById('stage').toDataURL('image/png')"))
         time.sleep(0.05)
     mic.evaluate("window.mic.stop()")
-    mic.wait_for_function("window.mic.end !== null", timeout=TIMEOUT_MS)
+    wait(mic, "window.mic.end !== null", "the stream's end")
 
     events = mic.evaluate("window.mic.events")
     frames = [e for e in events if e["type"] == "viseme"]
@@ -158,16 +176,15 @@ def test_obs_page_reconnects_after_restart(browser):
     first = ServerThread(ServerConfig(port=0))
     first.start()
     port = first.port
-    page = browser.new_page()
+    page = new_page(browser)
     try:
         page.goto(f"{first.http_url}/obs?room=restart")
-        page.wait_for_function("window.obs && window.obs.state.frames > 0", timeout=TIMEOUT_MS)
+        wait(page, "window.obs && window.obs.state.frames > 0", "the first frame")
         first.stop()
-        page.wait_for_function("!window.obs.state.connected", timeout=TIMEOUT_MS)
+        wait(page, "!window.obs.state.connected", "the disconnect")
         with ServerThread(ServerConfig(port=port)):
-            page.wait_for_function("window.obs.state.connected && window.obs.state.reconnects >= 1",
-                                   timeout=TIMEOUT_MS)
-            page.wait_for_function("window.obs.state.frames >= 2", timeout=TIMEOUT_MS)
+            wait(page, "window.obs.state.connected && window.obs.state.reconnects >= 1", "the reconnect")
+            wait(page, "window.obs.state.frames >= 2", "a frame from the new server")
     finally:
         page.close()
         first.stop()

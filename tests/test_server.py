@@ -556,3 +556,20 @@ def test_process_engine_refusal_and_disconnect(srv_process):
     refused, events = run(go())
     assert refused["code"] == "unsupported_fps"
     assert [as_export_entry(e) for e in visemes(events)] == expected_frames()
+
+
+def test_concurrent_streams_batched_exactly(srv):
+    """Streams pushed together in one engine round (batched LSTM steps) each get exactly their export frames."""
+    rate, chunks = pcm16_chunks(CLIP)
+    rate2, chunks2 = pcm16_chunks(CLIP2)
+
+    async def go():
+        return await asyncio.gather(*(publish(f"{srv.ws_url}/v1/stream?room=batch{i}",
+                                              {"type": "hello", "sample_rate": rate if i % 2 else rate2},
+                                              chunks if i % 2 else chunks2) for i in range(6)))
+    results = run(go())
+    want = {True: expected_frames(), False: expected_frames(CLIP2)}
+    for i, (_, events) in enumerate(results):
+        assert [as_export_entry(e) for e in visemes(events)] == want[bool(i % 2)]
+    engine = json.loads(http(srv, "/v1/stats")[2])["engine"]
+    assert engine["batched"] and engine["round_size_max"] > 1
