@@ -8,6 +8,7 @@ is chunked, so a file decoded in blocks and a live stream of the same samples gi
 from __future__ import annotations
 
 import io
+from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
 
@@ -37,17 +38,36 @@ def check_sample_rate(sample_rate: int) -> int:
     return int(sample_rate)
 
 
+# soxr's low-quality setting still filters alias-free up to 91% of the output band (7.3 kHz,
+# where the mel filters end at 7.6 kHz) and holds back 6 ms at 48 kHz against 21 ms for HQ:
+# in a live stream every held-back millisecond is latency.
+RESAMPLE_QUALITY = "LQ"
+
+
+@lru_cache(maxsize=64)
+def resampler_delay_ms(in_rate: int, out_rate: int = MODEL_SAMPLE_RATE) -> float:
+    """Audio a streaming resampler holds back (output it owes for input already given), in ms."""
+    if in_rate == out_rate:
+        return 0.0
+    r = soxr.ResampleStream(in_rate, out_rate, 1, dtype="float32", quality=RESAMPLE_QUALITY)
+    n_in = in_rate  # one second: long past the filter's start-up
+    produced = len(r.resample_chunk(np.zeros(n_in, np.float32)))
+    return round((n_in * out_rate / in_rate - produced) * 1000.0 / out_rate, 3)
+
+
 class Resampler:
     """Streaming resampler to ``out_rate``; chunking of the input does not change the output."""
 
     def __init__(self, in_rate: int, out_rate: int = MODEL_SAMPLE_RATE):
         self.in_rate = check_sample_rate(in_rate)
         self.out_rate = out_rate
+        self.delay_ms = resampler_delay_ms(self.in_rate, out_rate)
         self.reset()
 
     def reset(self) -> None:
         self._stream = (None if self.in_rate == self.out_rate else
-                        soxr.ResampleStream(self.in_rate, self.out_rate, 1, dtype="float32", quality="HQ"))
+                        soxr.ResampleStream(self.in_rate, self.out_rate, 1, dtype="float32",
+                                            quality=RESAMPLE_QUALITY))
 
     def push(self, samples: np.ndarray, last: bool = False) -> np.ndarray:
         """(n,) float32 at ``in_rate`` -> (m,) float32 at ``out_rate``."""

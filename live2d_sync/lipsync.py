@@ -99,10 +99,14 @@ class LipSync:
 
     @property
     def lookahead_ms(self) -> float:
-        """Audio after a moment that the pipeline needs before that moment's mouth is final."""
+        """Audio after a moment that the pipeline needs before that moment's mouth is final.
+
+        Half a window and the deltas (features), the model's delay, the noise filter's wait,
+        and what the resampler holds back when the input is not at the model's rate.
+        """
         hop = self.features_cfg.hop_ms
-        return self.features_cfg.lookahead_ms + (self.model.info.delay_hops +
-                                                 self.timeline.filter_lookahead_hops) * hop
+        return round(self.features_cfg.lookahead_ms + self._resampler.delay_ms +
+                     (self.model.info.delay_hops + self.timeline.filter_lookahead_hops) * hop, 3)
 
     def reset(self) -> None:
         """Forget the stream: the next push starts a new one at time 0."""

@@ -35,6 +35,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="how many times real time a publisher may stream after a 5 s burst (default 8)")
     p.add_argument("--engine", choices=["thread", "process"], default="thread",
                    help="run the engine in a thread of the server or in a child process (default %(default)s)")
+    p.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default="asyncio",
+                   help="event loop: asyncio's, uvloop (pip install uvloop), or auto (uvloop when installed)")
     p.add_argument("-v", "--verbose", action="store_true", help="log each connection's errors")
     p.set_defaults(func=serve_command)
 
@@ -114,10 +116,25 @@ def serve_command(args: argparse.Namespace) -> int:
         await running.close()
 
     try:
-        asyncio.run(main())
+        run_loop(main(), args.loop)
     except KeyboardInterrupt:
         pass
     return 0
+
+
+def run_loop(coro, which: str = "asyncio"):
+    """asyncio.run, on uvloop when asked for or, with "auto", when it is installed."""
+    import asyncio
+    if which != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            if which == "uvloop":
+                coro.close()
+                raise SystemExit("live2d-sync serve: --loop uvloop needs the uvloop package (pip install uvloop)")
+        else:
+            return uvloop.run(coro)
+    return asyncio.run(coro)
 
 
 def _default_character_name(s) -> str:

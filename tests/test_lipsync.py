@@ -74,6 +74,7 @@ def test_speech_moves_the_mouth(speech_16k):
 
 def test_lookahead_is_at_most_80_ms():
     assert LipSync().lookahead_ms <= 80
+    assert LipSync(48000).lookahead_ms <= 80  # the usual microphone rate, resampler included
 
 
 def test_reset_and_flush(speech_16k):
