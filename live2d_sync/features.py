@@ -195,7 +195,8 @@ class FeatureStream:
         last = (n_known if n_known is not None else self._static_done) - 1
 
         def at(offset):
-            j = np.clip(idx + offset, 0, last) - self._hist_start
+            # np.minimum/maximum: np.clip's argument checks cost more than the work on 2 rows.
+            j = np.minimum(np.maximum(idx + offset, 0), last) - self._hist_start
             return self._hist[j]
 
         num = np.zeros((len(idx), N_STATIC))
