@@ -167,20 +167,29 @@ class FeatureStream:
         mfcc = _rowwise_matmul(logmel, self._dct)
         return np.concatenate([mfcc, energy[:, None]], axis=1)
 
-    def _frames_from_buffer(self, n_total_frames: int) -> np.ndarray:
-        """Compute statics for frames up to ``n_total_frames`` from the buffer."""
+    def static_features(self, windows: np.ndarray) -> np.ndarray:
+        """(n, win) windows -> (n, 14) statics, in cache-sized blocks.
+
+        An FFT over minutes of frames at once runs ~20x slower per frame than in blocks; rows
+        are independent, so neither the blocks nor which stream a row came from change values
+        (a batcher may stack many streams' windows into one call).
+        """
+        if not len(windows):
+            return np.zeros((0, N_STATIC))
+        return np.concatenate([self._static(np.ascontiguousarray(windows[i:i + _BLOCK_FRAMES]))
+                               for i in range(0, len(windows), _BLOCK_FRAMES)])
+
+    def _windows_from_buffer(self, n_total_frames: int) -> np.ndarray:
+        """Take the windows of frames up to ``n_total_frames`` out of the buffer: (n, win)."""
         cfg = self.cfg
         n_new = n_total_frames - self._static_done
         if n_new <= 0:
-            return np.zeros((0, N_STATIC))
+            return np.zeros((0, cfg.win))
         view = np.lib.stride_tricks.sliding_window_view(self._buf, cfg.win)[::cfg.hop][:n_new]
-        # Blocks of frames that fit in cache: an FFT over minutes of frames at once runs ~20x
-        # slower per frame than in blocks, and rows are independent, so values do not change.
-        out = np.concatenate([self._static(np.ascontiguousarray(view[i:i + _BLOCK_FRAMES]))
-                              for i in range(0, n_new, _BLOCK_FRAMES)])
+        windows = np.ascontiguousarray(view)
         self._buf = self._buf[n_new * cfg.hop:]
         self._static_done = n_total_frames
-        return out
+        return windows
 
     def _deltas_upto(self, new_static: np.ndarray, n_final: int, n_known: int | None) -> np.ndarray:
         """Append statics; return feature rows for frames [emitted, n_final).
@@ -219,12 +228,16 @@ class FeatureStream:
 
     def push(self, samples: np.ndarray) -> np.ndarray:
         """(n,) float32 at ``cfg.sample_rate`` -> (m, 28) float32 feature frames now final."""
+        return self.push_static(self.static_features(self.push_windows(samples)))
+
+    def push_windows(self, samples: np.ndarray) -> np.ndarray:
+        """First half of ``push``: buffer the samples, return the windows now complete."""
         if self.finished:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
         cfg = self.cfg
         x = np.asarray(samples, dtype=np.float64).reshape(-1)
         if not len(x):
-            return np.zeros((0, cfg.dim), dtype=np.float32)
+            return np.zeros((0, cfg.win))
         emph = np.empty_like(x)
         emph[0] = x[0] - cfg.preemphasis * self._prev
         emph[1:] = x[1:] - cfg.preemphasis * x[:-1]
@@ -233,8 +246,11 @@ class FeatureStream:
         self._samples_in += len(x)
         # Frames whose whole window is buffered: those ending at or before the buffer's end.
         n_avail = self._static_done + max(0, (len(self._buf) - cfg.win) // cfg.hop + 1)
-        new = self._frames_from_buffer(n_avail)
-        return self._deltas_upto(new, max(self._emitted, self._static_done - cfg.delta_frames), None)
+        return self._windows_from_buffer(n_avail)
+
+    def push_static(self, static: np.ndarray) -> np.ndarray:
+        """Second half of ``push``: the statics of those windows -> feature frames now final."""
+        return self._deltas_upto(static, max(self._emitted, self._static_done - self.cfg.delta_frames), None)
 
     def flush(self) -> np.ndarray:
         """End of stream: the remaining frames, one per started hop of audio."""
@@ -245,7 +261,7 @@ class FeatureStream:
         need = (n_total - self._static_done - 1) * cfg.hop + cfg.win
         if need > len(self._buf):
             self._buf = np.concatenate([self._buf, np.zeros(need - len(self._buf))])
-        new = self._frames_from_buffer(n_total)
+        new = self.static_features(self._windows_from_buffer(n_total))
         out = self._deltas_upto(new, n_total, n_total)
         self.finished = True
         return out

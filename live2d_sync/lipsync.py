@@ -222,15 +222,20 @@ class LipSync:
 
     # --- public ------------------------------------------------------------------------------
 
-    def features_for(self, samples: np.ndarray) -> np.ndarray:
-        """First half of a push: audio -> the feature frames the model must see next."""
+    def windows_for(self, samples: np.ndarray) -> np.ndarray:
+        """Audio -> the analysis windows it completes (a batcher computes their features)."""
         if self._finished:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
         x = np.asarray(samples, dtype=np.float32).reshape(-1)
         self._samples_in += len(x)
         y = self._resampler.push(x)
         self._samples_model += len(y)
-        return self._features.push(y)
+        return self._features.push_windows(y)
+
+    def features_for(self, samples: np.ndarray) -> np.ndarray:
+        """First half of a push: audio -> the feature frames the model must see next."""
+        windows = self.windows_for(samples)
+        return self._features.push_static(self._features.static_features(windows))
 
     def frames_from(self, feats: np.ndarray, probs: np.ndarray | None = None) -> FrameBlock:
         """Second half of a push: model output (run here unless given) -> final frames."""
@@ -338,7 +343,20 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
 
     ONNX Runtime's LSTM computes each batch row independently, so batching changes no value.
     """
-    feats = [ls.features_for(x) for ls, x in streams]
+    windows = [ls.windows_for(x) for ls, x in streams]
+    # One feature computation for every stream's new windows (rows are independent).
+    feats: list[np.ndarray] = [np.zeros((0, 0))] * len(streams)
+    by_config: dict[object, list[int]] = {}
+    for i, (ls, _) in enumerate(streams):
+        by_config.setdefault(ls.features_cfg, []).append(i)
+    for idx in by_config.values():
+        fs = streams[idx[0]][0]._features
+        static = fs.static_features(np.concatenate([windows[i] for i in idx]))
+        start = 0
+        for i in idx:
+            n = len(windows[i])
+            feats[i] = streams[i][0]._features.push_static(static[start:start + n])
+            start += n
     out: list[FrameBlock | None] = [None] * len(streams)
     by_model: dict[int, list[int]] = {}
     for i, (ls, _) in enumerate(streams):
