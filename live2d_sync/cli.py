@@ -20,6 +20,29 @@ def _fail(msg: str) -> int:
     return 2
 
 
+def _timeline(args):
+    from dataclasses import replace
+
+    from .timeline import TimelineConfig
+
+    cfg = TimelineConfig()
+    if getattr(args, "min_hold_ms", None) is not None:
+        cfg = replace(cfg, min_hold=args.min_hold_ms > 0, min_hold_ms=max(1, args.min_hold_ms))
+    if getattr(args, "no_noise_filter", False):
+        cfg = replace(cfg, noise_filter=False)
+    if getattr(args, "no_rest_on_silence", False):
+        cfg = replace(cfg, rest_on_silence=False)
+    return cfg
+
+
+def _add_timeline_options(p) -> None:
+    g = p.add_argument_group("post-processing (timeline passes)")
+    g.add_argument("--min-hold-ms", type=int, default=None,
+                   help="shortest time a shape is shown (default 50; 0 turns the hold off; the paper's is 83)")
+    g.add_argument("--no-noise-filter", action="store_true", help="take every per-hop change of shape")
+    g.add_argument("--no-rest-on-silence", action="store_true", help="let the model decide in silence too")
+
+
 def cmd_export(args) -> int:
     from pathlib import Path
 
@@ -32,14 +55,14 @@ def cmd_export(args) -> int:
         if not args.output:
             return _fail("exporting a folder needs -o OUT_FOLDER")
         summary = export_tree(src, args.output, args.format, args.fps, args.mouth_set, args.jobs, args.model,
-                              progress=not args.quiet, force=args.force)
+                              progress=not args.quiet, force=args.force, timeline=_timeline(args))
         print(summary.text())
         return 1 if summary.failed else 0
     out = Path(args.output) if args.output else src.with_name(src.stem + EXTENSIONS[args.format])
     if out.is_dir():
         out = out / (src.stem + EXTENSIONS[args.format])
     try:
-        track = track_file(src, args.fps, args.mouth_set, args.model)
+        track = track_file(src, args.fps, args.mouth_set, args.model, _timeline(args))
     except (AudioError, FileNotFoundError) as e:
         return _fail(str(e))
     write_track(track, out, args.format)
@@ -53,7 +76,6 @@ def cmd_eval(args) -> int:
     from pathlib import Path
 
     from .evaluate import confusion_markdown, confusion_png, evaluate_dir, markdown_table, results_json
-    from .timeline import TimelineConfig
 
     d = Path(args.dir)
     if not (d / "manifest.tsv").exists():
@@ -61,7 +83,7 @@ def cmd_eval(args) -> int:
     sets = tuple(args.mouth_set) if args.mouth_set else ("rhubarb", "canonical")
     out = Path(args.out) if args.out else None
     res = evaluate_dir(d, sets, args.fps, args.model, pred_dir=(out / "tracks") if out else None,
-                       timeline=TimelineConfig(), progress=not args.quiet)
+                       timeline=_timeline(args), progress=not args.quiet)
     print(markdown_table(res, per_clip=not args.no_clips))
     for ms, r in res.items():
         print(f"### confusion, {ms} set (rows truth, columns prediction)\n")
@@ -148,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", help="an ONNX model other than the shipped one")
     e.add_argument("--force", action="store_true", help="redo files whose track already exists")
     e.add_argument("-q", "--quiet", action="store_true")
+    _add_timeline_options(e)
     e.set_defaults(func=cmd_export)
 
     v = sub.add_parser("eval", help="score the model on a folder of recordings with phone alignments")
@@ -159,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", help="folder for results.json, confusion PNGs and the predicted tracks")
     v.add_argument("--no-clips", action="store_true", help="only the overall rows")
     v.add_argument("-q", "--quiet", action="store_true")
+    _add_timeline_options(v)
     v.set_defaults(func=cmd_eval)
 
     t = sub.add_parser("train", help="train a model on corpus folders (needs the 'train' extra)")

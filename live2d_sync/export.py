@@ -159,17 +159,18 @@ def find_audio(root: Path) -> list[Path]:
                   and not p.name.startswith("."))
 
 
-def _export_one(src: str, dst: str, fmt: str, fps: int, mouth_set: str, model: str | None) -> float:
+def _export_one(src: str, dst: str, fmt: str, fps: int, mouth_set: str, model: str | None, timeline) -> float:
     from .lipsync import track_file
+    from .timeline import TimelineConfig
 
-    track = track_file(src, fps, mouth_set, model)
+    track = track_file(src, fps, mouth_set, model, timeline or TimelineConfig())
     write_track(track, dst, fmt)
     return track.duration_ms / 1000.0
 
 
 def export_tree(src_root: str | Path, out_root: str | Path, fmt: str = "json", fps: int = 24,
                 mouth_set: str = "canonical", jobs: int | None = None, model: str | None = None,
-                progress: bool = True, force: bool = False) -> BatchSummary:
+                progress: bool = True, force: bool = False, timeline=None) -> BatchSummary:
     """Mirror ``src_root`` into ``out_root``: one track per audio file, in parallel, resumable."""
     from tqdm import tqdm
 
@@ -191,14 +192,14 @@ def export_tree(src_root: str | Path, out_root: str | Path, fmt: str = "json", f
     if jobs == 1:
         for p, dst in todo:
             try:
-                summary.audio_s += _export_one(str(p), str(dst), fmt, fps, mouth_set, model)
+                summary.audio_s += _export_one(str(p), str(dst), fmt, fps, mouth_set, model, timeline)
                 summary.done += 1
             except (AudioError, OSError, ValueError) as e:
                 summary.failed.append((str(p), str(e)))
             bar.update(1)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as ex:
-            futs = {ex.submit(_export_one, str(p), str(dst), fmt, fps, mouth_set, model): p for p, dst in todo}
+            futs = {ex.submit(_export_one, str(p), str(dst), fmt, fps, mouth_set, model, timeline): p for p, dst in todo}
             for fut in as_completed(futs):
                 try:
                     summary.audio_s += fut.result()

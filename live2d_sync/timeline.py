@@ -40,8 +40,11 @@ class TimelineConfig:
     # pass the filter sooner.
     closed_filter_hops: int = 2
     min_hold: bool = True
-    # The paper's 2 frames at 24 fps: shorter shapes read as flicker, not speech.
-    min_hold_ms: int = 83
+    # Shapes shorter than about 50 ms read as flicker. At 12 and 24 fps one frame already lasts
+    # that long, so the hold acts at 30 fps (2 frames) and 60 fps (3). The paper's 2 frames at
+    # 24 fps (83 ms) cost 4 points of strict accuracy on real speech here
+    # (README: post-processing), delaying the shape after every short one.
+    min_hold_ms: int = 50
     # A closure may cut a hold short: a lips-together frame is worth more than a steady frame.
     closed_breaks_hold: bool = True
 

@@ -256,7 +256,7 @@ async def stream_mic(base_url: str, room: str, *, token: str | None = None, samp
         raise StreamError("no_microphone", f"no microphone to record from ({e}); pick one with --device "
                           "(`python -m sounddevice` lists them) or stream a file with --file") from None
     if sample_rate is None:
-        # 16 kHz is the engine's rate: no resampling on the server (which buffers ~25 ms).
+        # 16 kHz is the engine's rate: no resampling on the server (which holds back 6-20 ms).
         try:
             sd.check_input_settings(device, channels=1, dtype="int16", samplerate=16000)
             sample_rate = 16000

@@ -55,3 +55,16 @@ def test_model_info():
     r = run("model")
     assert r.returncode == 0
     assert json.loads(r.stdout)["lookahead_ms"] <= 80
+
+
+def test_timeline_passes_are_switchable(tmp_path, speech_wav):
+    """Turning the noise filter off can only add shape changes; --min-hold-ms 125 can only remove them."""
+    def changes(*opts):
+        out = tmp_path / "t.json"
+        r = run("export", speech_wav, "-o", out, "-q", *opts)
+        assert r.returncode == 0, r.stderr
+        return len(json.loads(out.read_text())["mouthCues"])
+
+    default = changes()
+    assert changes("--no-noise-filter") >= default
+    assert changes("--min-hold-ms", "125") <= default
