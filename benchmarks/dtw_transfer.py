@@ -10,7 +10,6 @@ import argparse
 import collections
 import time
 
-import numpy as np
 
 from live2d_sync.align import transfer_phones
 from live2d_sync.corpus import load_utterance, read_manifest

@@ -13,7 +13,7 @@ Resampling from 100 Hz hops to the output rate sits between 2 and 3 (in :mod:`li
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

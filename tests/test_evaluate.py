@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from live2d_sync.evaluate import Counts, evaluate_dir, truth_frames
 from live2d_sync.visemes import MOUTH_SETS

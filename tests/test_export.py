@@ -1,7 +1,6 @@
 import json
 import xml.etree.ElementTree as ET
 
-import numpy as np
 import pytest
 import soundfile as sf
 
