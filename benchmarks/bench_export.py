@@ -8,6 +8,9 @@ the audio's length, for each format; then a per-stage split measured in-process.
 """
 import argparse
 import os
+
+# As the CLI does: one BLAS thread (idle BLAS threads spin and burn CPU time).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import resource
 import subprocess
 import sys
@@ -77,7 +80,6 @@ def main():
             print(f"| {minutes:g} min | {int(r.stdout.split()[-1]) / 1024:.0f} MB |")
             long_wav.unlink()
 
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         from live2d_sync.audio import load_audio
         from live2d_sync.export import write_track
         from live2d_sync.features import compute_features

@@ -95,13 +95,18 @@ def write_frames(track: Track, f: TextIO) -> None:
             "soundFile": _sound_file(track), "duration": round(track.duration_ms / 1000, 3),
             "fps": track.fps, "mouth_set": track.mouth_set}
     f.write(json.dumps(head)[:-1] + ', "frames": [\n')
-    names = track.names
+    names = [json.dumps(n) for n in track.names]
+    keys = [json.dumps(n) + ": " for n in CANONICAL]
+    probs = track.probabilities.tolist()
+    intensity = track.intensity.tolist()
+    # Formatted by hand (json.dumps per entry is most of an export's time); the values are
+    # Python's round() of the same numbers Frame.to_dict gives, so stream and file agree.
     for k in range(len(track.viseme)):
-        p = track.probabilities[k]
-        entry = {"frame": k, "t": round((k + 0.5) / track.fps, 6), "viseme": names[track.viseme[k]],
-                 "probabilities": {n: round(float(x), 4) for n, x in zip(CANONICAL, p)},
-                 "intensity": round(float(track.intensity[k]), 3)}
-        f.write(("" if k == 0 else ",\n") + json.dumps(entry))
+        p = ", ".join(k_ + repr(round(v, 4)) for k_, v in zip(keys, probs[k]))
+        sep = ",\n" if k else ""
+        f.write(f'{sep}{{"frame": {k}, "t": {round((k + 0.5) / track.fps, 6)!r}, '
+                f'"viseme": {names[track.viseme[k]]}, "probabilities": {{{p}}}, '
+                f'"intensity": {round(intensity[k], 3)!r}}}')
     f.write("\n]}\n")
 
 

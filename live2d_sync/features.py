@@ -180,13 +180,14 @@ class FeatureStream:
                                for i in range(0, len(windows), _BLOCK_FRAMES)])
 
     def _windows_from_buffer(self, n_total_frames: int) -> np.ndarray:
-        """Take the windows of frames up to ``n_total_frames`` out of the buffer: (n, win)."""
+        """Take the windows of frames up to ``n_total_frames`` out of the buffer: (n, win) view."""
         cfg = self.cfg
         n_new = n_total_frames - self._static_done
         if n_new <= 0:
             return np.zeros((0, cfg.win))
-        view = np.lib.stride_tricks.sliding_window_view(self._buf, cfg.win)[::cfg.hop][:n_new]
-        windows = np.ascontiguousarray(view)
+        # A strided view, copied block by block later: a copy of minutes of overlapping windows
+        # at once would be 2.5x the audio's size.
+        windows = np.lib.stride_tricks.sliding_window_view(self._buf, cfg.win)[::cfg.hop][:n_new]
         self._buf = self._buf[n_new * cfg.hop:]
         self._static_done = n_total_frames
         return windows

@@ -101,3 +101,9 @@ def test_folder_export(tmp_path, speech_wav):
     again = export_tree(src, out, "tsv", jobs=1, progress=False)
     assert again.skipped == 2 and again.done == 0
     assert "2 already done" in again.text() and "1 failed" in again.text()
+
+
+def test_frames_file_entries_equal_stream_frames(track):
+    """Each entry of the frames file is exactly the stream's Frame.to_dict for that frame."""
+    d = json.loads(format_track(track, "frames"))
+    assert d["frames"] == [f.to_dict() for f in track.frames]
