@@ -573,3 +573,61 @@ def test_concurrent_streams_batched_exactly(srv):
         assert [as_export_entry(e) for e in visemes(events)] == want[bool(i % 2)]
     engine = json.loads(http(srv, "/v1/stats")[2])["engine"]
     assert engine["batched"] and engine["round_size_max"] > 1
+
+
+class _FakeMicrophone:
+    """A stand-in for the sounddevice module: an input device that 'hears' a WAV file.
+
+    The machine has no sound card, so PortAudio cannot be exercised here; this drives the
+    client's real capture path (callback thread -> queue -> websocket) with known samples.
+    """
+
+    class PortAudioError(Exception):
+        pass
+
+    def __init__(self, path, on_done):
+        self.samples, self.rate = sf.read(str(path), dtype="int16")
+        self.on_done = on_done
+
+    def query_devices(self, device=None, kind=None):
+        return {"name": "fake mic", "default_samplerate": float(self.rate), "max_input_channels": 1}
+
+    def check_input_settings(self, device=None, channels=1, dtype="int16", samplerate=None):
+        if samplerate != self.rate:
+            raise self.PortAudioError(f"{samplerate} Hz not supported")
+
+    def InputStream(self, samplerate, channels, dtype, blocksize, latency, device, callback):  # noqa: N802
+        import contextlib
+        import threading
+
+        mic = self
+
+        @contextlib.contextmanager
+        def stream():
+            def run():
+                for i in range(0, len(mic.samples), blocksize):
+                    callback(mic.samples[i:i + blocksize].reshape(-1, 1), blocksize, None, None)
+                    time.sleep(0.002)
+                time.sleep(0.3)  # let the last blocks reach the queue before stopping
+                mic.on_done()
+            t = threading.Thread(target=run, daemon=True)
+            t.start()
+            yield
+            t.join(5)
+        return stream()
+
+
+def test_python_client_streams_the_microphone(srv, monkeypatch):
+    """`stream` from a microphone sends what the device captures and gets the export's frames."""
+    from server.client import stream_mic
+
+    async def go():
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        fake = _FakeMicrophone(CLIP, lambda: loop.call_soon_threadsafe(stop.set))
+        monkeypatch.setitem(sys.modules, "sounddevice", fake)
+        return await stream_mic(srv.ws_url, "mic", stop=stop)
+
+    result = run(go())
+    assert result.ready["sample_rate"] == 16000
+    assert [as_export_entry(e) for e in result.frames] == expected_frames()
