@@ -119,7 +119,7 @@ def cmd_corpus_build(args) -> int:
 
     engines = tuple(args.engines.split(","))
     rows = build_corpus(args.text, args.output, variants_per_voice=args.variants, engines=engines,
-                        limit=args.limit, jobs=args.jobs, progress=not args.quiet)
+                        limit=args.limit, jobs=args.jobs, progress=not args.quiet, seed=args.seed)
     hours = sum(float(r["duration_s"]) for r in rows) / 3600
     print(f"{args.output}: {len(rows)} utterances, {hours:.2f} h")
     return 0
@@ -215,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--variants", type=int, default=2, help="rate/pitch settings per sentence and voice")
     b.add_argument("--limit", type=int, default=None, help="only the first N sentences")
     b.add_argument("--jobs", type=int, default=None)
+    b.add_argument("--seed", type=int, default=0, help="another seed, another selection of settings")
     b.add_argument("-q", "--quiet", action="store_true")
     b.set_defaults(func=cmd_corpus_build)
 

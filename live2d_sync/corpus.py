@@ -128,8 +128,13 @@ def _write_manifest(out: Path, rows: list[dict]) -> None:
 
 def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voice: int = 2,
                  engines: tuple[str, ...] = ("flite", "festival", "espeak"), limit: int | None = None,
-                 jobs: int | None = None, batch_size: int = 40, progress: bool = True) -> list[dict]:
-    """Render ``text_file`` with every available voice; resumable (done ids are kept)."""
+                 jobs: int | None = None, batch_size: int = 40, progress: bool = True,
+                 seed: int = 0) -> list[dict]:
+    """Render ``text_file`` with every available voice; resumable (done ids are kept).
+
+    ``seed`` picks which rate/pitch settings (and espeak speaker variants) each sentence gets;
+    another seed renders another selection.
+    """
     sentences = read_sentences(text_file)
     if limit:
         sentences = sentences[:limit]
@@ -140,7 +145,7 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
     for engine, name, variants in voice_plan(engines):
         per_voice: dict[tts.Voice, list[Sentence]] = {}
         for s in sentences:
-            rng = random.Random(_seed(engine, name, s.id))
+            rng = random.Random(_seed(engine, name, s.id, *([str(seed)] if seed else [])))
             speaker = name + (rng.choice(ESPEAK_SPEAKERS) if engine == "espeak" else "")
             for rate, pitch in rng.sample(variants, min(variants_per_voice, len(variants))):
                 v = tts.Voice(engine, speaker, rate, pitch)
