@@ -18,7 +18,6 @@ except RuntimeError as e:  # libespeak-ng1 not installed
 
 VOWELS = {"AA", "AE", "AH", "AH0", "AH1", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY",
           "OW", "OY", "UH", "UW", "AX"}
-ARCTIC = Path(__file__).resolve().parents[2] / "shared" / "data" / "text" / "arctic_prompts.txt"
 
 
 def _check_track(phones, n_samples, rate=22050):
@@ -123,12 +122,20 @@ def test_stress_on_strut_vowel():
     assert labels[labels.index("V") - 1] == "AH0"
 
 
-def test_arctic_sample_maps():
-    if not ARCTIC.exists():
-        pytest.skip(f"{ARCTIC} not found")
-    lines = [ln.split("\t", 1)[1] for ln in ARCTIC.read_text().splitlines() if "\t" in ln]
-    for voice in ("en-us", "en-gb-x-gbcwmd"):
-        for text in lines[::40]:
+# Sentences that between them use every English vowel and consonant, numbers and punctuation.
+VARIED = [
+    "The quick brown fox jumps over the lazy dog, doesn't it?",
+    "Judge Wyatt measured the azure vision through thick glass in 1984.",
+    "Oh boy, the choir sang 'Auld Lang Syne' at noon on the fourth of July!",
+    "Hmm, pleasure and leisure: she usually chose the beige rouge.",
+    "Poor Ruth's flour tower fell; their weird hour was near.",
+    "Yes, the thirty-three earthworms squirmed under the burned birch.",
+]
+
+
+def test_varied_sentences_map():
+    for voice in ("en-us", "en-gb-x-gbcwmd", "en-gb-scotland"):
+        for text in VARIED:
             audio, phones, rate = tts._synthesize_array(text, voice)
             _check_track(phones, audio.size, rate)
 
