@@ -70,6 +70,21 @@ class FrameBlock:
                           np.concatenate([b.intensity for b in blocks]))
 
 
+def frames_of(block: FrameBlock, fps: int, mouth_set: str) -> list[Frame]:
+    """Frame objects of an array block (what the server sends and ``frames`` exports hold)."""
+    names = MOUTH_SETS[mouth_set]
+    out = []
+    for i in range(len(block)):
+        k = block.start + i
+        p = block.probabilities[i]
+        name = names[block.viseme[i]]
+        out.append(Frame(frame=k, t_ms=(k + 0.5) * 1000.0 / fps, viseme=name,
+                         canonical=name if mouth_set == "canonical" else CANONICAL[int(p.argmax())],
+                         probabilities={n: round(float(v), 4) for n, v in zip(CANONICAL, p)},
+                         intensity=round(float(block.intensity[i]), 3)))
+    return out
+
+
 class LipSync:
     """Streaming lip sync for one voice. Not thread-safe; the model it uses is shared."""
 
@@ -265,16 +280,7 @@ class LipSync:
         return self._emit_frames(n_output_frames(duration_ms, self.fps))
 
     def frames(self, block: FrameBlock) -> list[Frame]:
-        out = []
-        for i in range(len(block)):
-            k = block.start + i
-            p = block.probabilities[i]
-            out.append(Frame(frame=k, t_ms=(k + 0.5) * 1000.0 / self.fps, viseme=self.names[block.viseme[i]],
-                             canonical=CANONICAL[int(p.argmax())] if self.mouth_set != "canonical"
-                             else self.names[block.viseme[i]],
-                             probabilities={n: round(float(v), 4) for n, v in zip(CANONICAL, p)},
-                             intensity=round(float(block.intensity[i]), 3)))
-        return out
+        return frames_of(block, self.fps, self.mouth_set)
 
     def push(self, samples: np.ndarray) -> list[Frame]:
         """(n,) float32 mono samples at ``sample_rate``, any n -> frames that became final."""
@@ -310,15 +316,7 @@ class Track:
 
     @property
     def frames(self) -> list[Frame]:
-        out = []
-        for k in range(len(self.viseme)):
-            p = self.probabilities[k]
-            name = self.names[self.viseme[k]]
-            out.append(Frame(k, (k + 0.5) * 1000.0 / self.fps, name,
-                             name if self.mouth_set == "canonical" else CANONICAL[int(p.argmax())],
-                             {n: round(float(v), 4) for n, v in zip(CANONICAL, p)},
-                             round(float(self.intensity[k]), 3)))
-        return out
+        return frames_of(FrameBlock(0, self.viseme, self.probabilities, self.intensity), self.fps, self.mouth_set)
 
     def cues(self) -> list[tuple[float, float, str]]:
         """Runs of equal shape as (start_s, end_s, name), contiguous from 0 to the end."""
