@@ -6,6 +6,7 @@ place that calls the engine). See ``docs/protocol.md`` for the wire protocol.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import ipaddress
 import logging
@@ -219,11 +220,29 @@ class _Connection:
         return False
 
 
+@contextlib.asynccontextmanager
+async def _websocket_errors(ws: web.WebSocketResponse, what: str, count_in: "Server | None" = None):
+    """A websocket handler's ending: a refusal is sent as its error message and close code, a
+    vanished peer ends quietly, and a bug is logged and reported as ``internal_error``, so no
+    connection's failure reaches the server or another client."""
+    try:
+        yield
+    except ProtocolError as e:
+        if count_in is not None:
+            count_in.counters["errors"] += 1
+        await _fail(ws, e)
+    except (ConnectionError, asyncio.CancelledError):
+        pass
+    except Exception as e:
+        log.exception("%s failed", what)
+        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
+
+
 async def handle_stream(request: web.Request) -> web.WebSocketResponse:
     srv = request.app[SERVER]
     ws = await _prepare(request)
     publisher = _Publisher(srv, ws)
-    try:
+    async with _websocket_errors(ws, "stream", srv):
         with _Connection(srv):
             room = srv.hub.join_publisher(request.query.get("room"), publisher)
             publisher.room = room
@@ -231,14 +250,6 @@ async def handle_stream(request: web.Request) -> web.WebSocketResponse:
                 await publisher.run()
             finally:
                 publisher.leave()
-    except ProtocolError as e:
-        srv.counters["errors"] += 1
-        await _fail(ws, e)
-    except (ConnectionError, asyncio.CancelledError):
-        pass
-    except Exception as e:
-        log.exception("stream failed")
-        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
     return ws
 
 
@@ -434,7 +445,7 @@ async def handle_watch(request: web.Request) -> web.WebSocketResponse:
     srv = request.app[SERVER]
     ws = await _prepare(request)
     watcher = _Watcher(ws, srv.limits.watcher_queue_events)
-    try:
+    async with _websocket_errors(ws, "watch"):
         with _Connection(srv):
             room = srv.hub.join_subscriber(request.query.get("room"), watcher)
             try:
@@ -445,20 +456,13 @@ async def handle_watch(request: web.Request) -> web.WebSocketResponse:
                 await _run_with_sender(ws, watcher.run(), "watchers")
             finally:
                 srv.hub.leave_subscriber(room, watcher)
-    except ProtocolError as e:
-        await _fail(ws, e)
-    except (ConnectionError, asyncio.CancelledError):
-        pass
-    except Exception as e:
-        log.exception("watch failed")
-        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
     return ws
 
 
 async def handle_obs(request: web.Request) -> web.WebSocketResponse:
     srv = request.app[SERVER]
     ws = await _prepare(request)
-    try:
+    async with _websocket_errors(ws, "obs"):
         with _Connection(srv):
             room_name = validate_room(request.query.get("room"))
             art = await srv.art(request.query.get("character") or srv.default_character())
@@ -489,13 +493,6 @@ async def handle_obs(request: web.Request) -> web.WebSocketResponse:
                     del srv.stages[key]
                     await stage.close()
                     srv.hub.leave_subscriber(stage.room, stage)
-    except ProtocolError as e:
-        await _fail(ws, e)
-    except (ConnectionError, asyncio.CancelledError):
-        pass
-    except Exception as e:
-        log.exception("obs failed")
-        await _fail(ws, ProtocolError("internal_error", f"internal error: {type(e).__name__}: {e}"))
     return ws
 
 
