@@ -108,7 +108,7 @@ def cmd_train(args) -> int:
     cfg = TrainConfig(hidden_size=args.hidden, delay_hops=args.delay_hops, epochs=args.epochs,
                       steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
-                      stream_start_prob=args.stream_start_prob, workers=args.workers,
+                      stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init)
     return 0
@@ -202,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=3e-3)
     t.add_argument("--stream-start-prob", type=float, default=0.25,
                    help="share of training sequences that keep the stream's start")
+    t.add_argument("--label-jitter-ms", type=float, default=0.0,
+                   help="move each label boundary by up to this much at random (training only)")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")
     t.add_argument("--init", help="start from this checkpoint (fine-tuning)")
     t.set_defaults(func=cmd_train)

@@ -48,6 +48,7 @@ class TrainConfig:
     augment_prob: float = 0.85
     speed_range: tuple[float, float] = (0.88, 1.14)
     stream_start_prob: float = 0.25
+    label_jitter_ms: float = 0.0
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -55,8 +56,19 @@ class TrainConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
 
 
-def _labels(phones, n_hops: int, cfg: FeatureConfig, time_scale: float = 1.0) -> np.ndarray:
+def _labels(phones, n_hops: int, cfg: FeatureConfig, time_scale: float = 1.0,
+            jitter_ms: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     segs = [(s / time_scale, e / time_scale, j) for s, e, j in joint_segments(phones)]
+    if jitter_ms and rng is not None and len(segs) > 1:
+        # Move each boundary between two segments by up to +-jitter, never past a neighbour:
+        # real boundaries are not as sharp as a synthesizer's, and human labels disagree by this much.
+        bounds = np.array([e for _, e, _ in segs[:-1]])
+        lo = np.array([s for s, _, _ in segs[:-1]])
+        hi = np.array([e for _, e, _ in segs[1:]])
+        moved = np.clip(bounds + rng.uniform(-jitter_ms, jitter_ms, len(bounds)) / 1000.0, lo, hi)
+        starts = np.concatenate([[segs[0][0]], moved])
+        ends = np.concatenate([moved, [segs[-1][1]]])
+        segs = [(a, b, j) for a, b, (_, _, j) in zip(starts, ends, segs)]
     return sample_segments(segs, hop_centres_ms(n_hops, cfg) / 1000.0)
 
 
@@ -102,7 +114,7 @@ class _Examples:
         else:
             audio = aug.gain_db(audio, rng.uniform(-20, 3))
         feats = compute_features(audio, fc)
-        labels = _labels(segs, len(feats), fc, factor)
+        labels = _labels(segs, len(feats), fc, factor, cfg.label_jitter_ms, rng)
         if len(feats) > cfg.seq_hops:
             # Some sequences keep the stream's true start (the window's zero padding, a fresh
             # state in silence), which a live stream always begins with.
