@@ -90,3 +90,19 @@ def test_shipped_model_metadata():
     assert m.info.features.dim == 28 and m.info.features.hop_ms == 10 and m.info.features.win_ms == 25
     assert len(m.info.classes) == 17
     assert json.dumps(m.info.training)
+
+
+def test_label_jitter_moves_boundaries_within_bounds():
+    """Jittered labels keep the phone order and move each boundary by at most the jitter."""
+    from live2d_sync.features import FeatureConfig
+    from live2d_sync.train import _labels
+
+    phones = [(0.0, 0.1, "sil"), (0.1, 0.16, "M"), (0.16, 0.3, "AA1"), (0.3, 0.4, "sil")]
+    exact = _labels(phones, 40, FeatureConfig())
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        j = _labels(phones, 40, FeatureConfig(), 1.0, 20.0, rng)
+        runs = [int(v) for i, v in enumerate(j) if i == 0 or v != j[i - 1]]
+        assert runs == [int(v) for i, v in enumerate(exact) if i == 0 or v != exact[i - 1]]
+        changes = np.flatnonzero(np.diff(j)) + 1
+        assert np.all(np.abs(changes - (np.flatnonzero(np.diff(exact)) + 1)) <= 2)
