@@ -11,8 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .features import FeatureConfig, compute_features, hop_centres_ms
-from .visemes import joint_segments, sample_segments
+from .features import FeatureConfig, compute_features
 
 # Cepstra without c0 (loudness) and without deltas: the spectral shape is what two voices saying
 # the same phone share; per-utterance normalisation removes each voice's own average timbre.
@@ -41,23 +40,6 @@ def dtw_path(a: np.ndarray, b: np.ndarray, band: float = 0.25) -> np.ndarray:
     path = dtw_ndim.warping_path(np.ascontiguousarray(a, np.float64), np.ascontiguousarray(b, np.float64),
                                  window=window, use_c=True)
     return np.array(path, dtype=np.int64)
-
-
-def transfer_labels(ref_feats: np.ndarray, ref_labels: np.ndarray, target_feats: np.ndarray) -> np.ndarray:
-    """Per-hop labels of the target: each target hop takes the label of its matched reference hop.
-
-    Where several reference hops match one target hop, the middle one decides.
-    """
-    path = dtw_path(alignment_features(ref_feats), alignment_features(target_feats))
-    out = np.zeros(len(target_feats), np.int64)
-    for j in range(len(target_feats)):
-        i = path[path[:, 1] == j, 0]
-        out[j] = ref_labels[i[len(i) // 2]]
-    return out
-
-
-def hop_labels(phones, n_hops: int, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
-    return sample_segments(joint_segments(phones), hop_centres_ms(n_hops, cfg) / 1000.0)
 
 
 def transfer_phones(ref_audio: np.ndarray, ref_phones, target_audio: np.ndarray,
@@ -100,7 +82,7 @@ def label_own_recordings(recordings_dir: str | Path, reference_corpus: str | Pat
     import soundfile as sf
 
     from .audio import load_audio
-    from .corpus import MANIFEST_COLUMNS, _write_manifest, load_utterance, read_manifest
+    from .corpus import load_utterance, read_manifest, write_manifest
     from .export import find_audio
     from .visemes import write_phones
 
@@ -139,6 +121,5 @@ def label_own_recordings(recordings_dir: str | Path, reference_corpus: str | Pat
                          label_source=f"dtw-transfer from {ref['id']}", license="user recording",
                          origin=str(w), engine="recording", voice="own", rate_pct="", pitch_pct="",
                          sentence=sid))
-    assert set(rows[0]) == set(MANIFEST_COLUMNS)
-    _write_manifest(out, rows)
+    write_manifest(out, rows)
     return rows

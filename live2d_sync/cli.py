@@ -10,9 +10,11 @@ import sys
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-FPS_CHOICES = (12, 24, 30, 60)
-MOUTH_SETS = ("canonical", "rhubarb", "preston-blair")
-FORMATS = ("json", "tsv", "xml", "dat", "frames")
+from .export import FORMATS  # noqa: E402  (after the thread settings: it imports numpy)
+from .lipsync import SUPPORTED_FPS as FPS_CHOICES  # noqa: E402
+from .visemes import MOUTH_SETS as _SETS  # noqa: E402
+
+MOUTH_SETS = tuple(_SETS)
 
 
 def _fail(msg: str) -> int:

@@ -9,8 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-FPS_CHOICES = (12, 24, 30, 60)
-MOUTH_SETS = ("canonical", "rhubarb", "preston-blair")
+from live2d_sync.cli import FPS_CHOICES, MOUTH_SETS  # one definition, the engine's
 
 
 def _fail(msg: str) -> int:

@@ -117,7 +117,7 @@ def read_manifest(corpus_dir: str | Path) -> list[dict]:
     return [dict(zip(lines[0], l)) for l in lines[1:]]
 
 
-def _write_manifest(out: Path, rows: list[dict]) -> None:
+def write_manifest(out: Path, rows: list[dict]) -> None:
     tmp = out / "manifest.tsv.tmp"
     with open(tmp, "w", encoding="utf-8") as f:
         f.write("\t".join(MANIFEST_COLUMNS) + "\n")
@@ -166,9 +166,9 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
                 rows += new
                 bar.update(len(new))
                 if n % 10 == 0:  # a killed build keeps what it rendered
-                    _write_manifest(out, rows)
+                    write_manifest(out, rows)
         bar.close()
-    _write_manifest(out, rows)
+    write_manifest(out, rows)
     tmp = out / ".tmp"
     if tmp.exists() and not any(tmp.iterdir()):
         tmp.rmdir()

@@ -7,7 +7,7 @@ stream's frames are equal by construction, and memory stays flat on files of hou
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -308,11 +308,10 @@ class Track:
     lookahead_ms: float
     model_name: str
     sound_file: str = ""
-    names: tuple[str, ...] = field(default=())
 
-    def __post_init__(self):
-        if not self.names:
-            self.names = MOUTH_SETS[self.mouth_set]
+    @property
+    def names(self) -> tuple[str, ...]:
+        return MOUTH_SETS[self.mouth_set]
 
     @property
     def frames(self) -> list[Frame]:

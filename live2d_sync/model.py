@@ -9,7 +9,6 @@ metadata, never from constants here. No torch: serving and exporting run on onnx
 from __future__ import annotations
 
 import json
-import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
@@ -65,7 +64,6 @@ class VisemeModel:
             )
         except KeyError as e:
             raise ValueError(f"{self.path} is not a live2d-sync model (metadata {e} missing)") from None
-        self._lock = threading.Lock()
 
     def initial_state(self, batch: int = 1) -> tuple[np.ndarray, np.ndarray]:
         shape = (self.info.num_layers, batch, self.info.hidden_size)

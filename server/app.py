@@ -25,7 +25,7 @@ from aiohttp import WSMsgType, web
 from . import __version__
 from .engine import EngineWorker
 from .protocol import (
-    CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, EventQueue, Hello, Hub, Limits,
+    CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, SUPPORTED_FPS, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
     validate_character, validate_room, viseme_message,
 )
@@ -346,8 +346,7 @@ class _Publisher:
         self.governor = RateGovernor(hello.sample_rate, limits.max_speed, limits.burst_ms, time.monotonic())
         self.frames = 0
         self.srv.counters["streams"] += 1
-        from live2d_sync.visemes import MOUTH_SETS as SETS
-        ready = ready_message(hello, stream.lookahead_ms, SETS[hello.mouth_set], self.room.name)
+        ready = ready_message(hello, stream.lookahead_ms, MOUTH_SETS[hello.mouth_set], self.room.name)
         self.room.ready = ready
         self._emit(ready)
 
@@ -599,8 +598,9 @@ def _export_params(query) -> tuple[str, float, str]:
         fps = float(query.get("fps", "24"))
     except ValueError:
         raise ProtocolError("unsupported_fps", f"fps {query.get('fps')!r} is not a number") from None
-    if not 1 <= fps <= 120:
-        raise ProtocolError("unsupported_fps", f"fps {fps:g} is not supported: use 1..120")
+    if fps not in SUPPORTED_FPS:
+        raise ProtocolError("unsupported_fps", f"fps {fps:g} is not supported: use one of "
+                            f"{', '.join(map(str, SUPPORTED_FPS))}")
     return fmt, fps, ms
 
 

@@ -14,11 +14,13 @@ from typing import Any, Iterable, Protocol
 
 import numpy as np
 
+from live2d_sync.lipsync import SUPPORTED_FPS
+from live2d_sync.visemes import MOUTH_SETS
+
 PROTOCOL_VERSION = 1
 
-# Mirrors live2d_sync.visemes.MOUTH_SETS keys; validated here so a bad hello is refused before
-# the engine is touched. The engine stays the authority: it may still refuse a combination.
-MOUTH_SETS = ("canonical", "rhubarb", "preston-blair")
+# Mouth sets and frame rates are the engine's own lists, so a bad hello is refused before the
+# engine is touched, with the same choices the engine would give.
 FORMATS = {"pcm16": 2, "f32": 4}
 
 # WebSocket close codes (RFC 6455 section 7.4.1); the JSON error before the close names the
@@ -217,8 +219,9 @@ def parse_hello(text: str | bytes, limits: Limits = Limits()) -> Hello:
     fps = obj.get("fps", 24)
     if not _is_number(fps):
         raise ProtocolError("bad_hello", f"fps must be a number, got {fps!r}")
-    if not 1 <= fps <= 120:
-        raise ProtocolError("unsupported_fps", f"fps {fps} is not supported: use 1..120")
+    if fps not in SUPPORTED_FPS:
+        raise ProtocolError("unsupported_fps", f"fps {fps} is not supported: use one of "
+                            f"{', '.join(map(str, SUPPORTED_FPS))}")
     client = obj.get("client")
     if client is not None and not isinstance(client, str):
         raise ProtocolError("bad_hello", f"client must be a string, got {client!r}")
