@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--label-jitter-ms", type=float, default=0.0,
                    help="move each label boundary by up to this much at random (training only)")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")
-    t.add_argument("--init", help="start from this checkpoint (fine-tuning)")
+    t.add_argument("--init", help="start from this checkpoint or .onnx model (fine-tuning; 'shipped' for the shipped model)")
     t.set_defaults(func=cmd_train)
 
     c = sub.add_parser("corpus", help="training corpora")

@@ -46,6 +46,10 @@ class FeatureConfig:
     cmn_ms: int = 0
     # Starting point of the running mean (the training data's mean cepstrum), per MFCC.
     cmn_init: tuple[float, ...] = field(default_factory=tuple)
+    # Only frames louder than this (window RMS, dBFS) update the running mean: a streamer's
+    # minute of silence must not pull it to the room's noise, which would make their first
+    # words after it look like a different microphone.
+    cmn_gate_dbfs: int = -55
 
     @property
     def win(self) -> int:
@@ -152,6 +156,9 @@ class FeatureStream:
         if cfg.cmn_ms:
             init = np.asarray(cfg.cmn_init or np.zeros(cfg.n_mfcc), dtype=np.float64)
             self._cmn_zi = ((1.0 - self._cmn_b[0]) * init)[None, :]  # (filter order 1, n_mfcc)
+            # The mean itself, kept rather than recomputed from the filter state so that quiet
+            # frames get bit-identical values however the stream is chunked.
+            self._cmn_mean = init[None, :]
         self.finished = False
 
     @property
@@ -217,9 +224,17 @@ class FeatureStream:
         if cfg.cmn_ms:
             from scipy.signal import lfilter  # only for mean normalisation: scipy is slow to import
 
-            mean, zi = lfilter(self._cmn_b, self._cmn_a, static[:, :cfg.n_mfcc], axis=0,
-                               zi=self._cmn_zi)
-            self._cmn_zi = zi
+            # The gate's level in the log-energy column's units (log of a window's summed squares).
+            gate = np.log(cfg.win * (10.0 ** (cfg.cmn_gate_dbfs / 20.0)) ** 2)
+            loud = static[:, N_STATIC - 1] >= gate
+            mean = np.repeat(self._cmn_mean, len(static), axis=0)
+            if loud.any():
+                m, self._cmn_zi = lfilter(self._cmn_b, self._cmn_a, static[loud, :cfg.n_mfcc], axis=0,
+                                          zi=self._cmn_zi)
+                # Quiet frames keep the mean of the last loud frame before them.
+                last = np.cumsum(loud) - 1
+                mean[last >= 0] = m[last[last >= 0]]
+                self._cmn_mean = m[-1:]
             static[:, :cfg.n_mfcc] -= mean
         self._emitted = n_final
         keep_from = max(0, n_final - d - self._hist_start)

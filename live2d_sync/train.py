@@ -15,7 +15,7 @@ import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -245,17 +245,66 @@ def export_onnx(model, cfg: TrainConfig, path: str | Path, name: str, training: 
     model.train()
 
 
+def onnx_architecture(path: str | Path) -> dict:
+    """The settings of a live2d-sync ONNX model that fine-tuning must keep (size, delay, features)."""
+    import onnx
+
+    m = onnx.load(str(path), load_external_data=False)
+    meta = {p.key[len(META_PREFIX):]: p.value for p in m.metadata_props if p.key.startswith(META_PREFIX)}
+    if "hidden_size" not in meta:
+        raise ValueError(f"{path} is not a live2d-sync model (no {META_PREFIX}hidden_size metadata)")
+    return dict(hidden_size=int(meta["hidden_size"]), num_layers=int(meta["num_layers"]),
+                delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
+
+
+def state_from_onnx(path: str | Path, cfg: TrainConfig) -> dict:
+    """Torch weights of a live2d-sync ONNX model, to fine-tune it (the shipped one included)."""
+    import onnx
+    from onnx import numpy_helper
+
+    arch = onnx_architecture(path)
+    for k, v in arch.items():
+        if getattr(cfg, k) != v:
+            raise ValueError(f"{path} has {k}={v!r} but training asks for {getattr(cfg, k)!r}")
+    if cfg.num_layers != 1:
+        raise ValueError("fine-tuning from ONNX supports one-layer models")
+    m = onnx.load(str(path))
+    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    lstm = next(n for n in m.graph.node if n.op_type == "LSTM")
+    matmul = next(n for n in m.graph.node if n.op_type == "MatMul")
+    w, r, b = (init[n] for n in lstm.input[1:4])
+    # ONNX orders the LSTM gates input, output, forget, cell; torch input, forget, cell, output.
+    order = lambda a: np.concatenate([np.split(a, 4)[i] for i in (0, 2, 3, 1)])
+    hsz = cfg.hidden_size
+    state = {"mean": init["m.mean"], "std": init["m.std"],
+             "lstm.weight_ih_l0": order(w[0]), "lstm.weight_hh_l0": order(r[0]),
+             "lstm.bias_ih_l0": order(b[0, :4 * hsz]), "lstm.bias_hh_l0": order(b[0, 4 * hsz:]),
+             "out.weight": init[matmul.input[1]].T, "out.bias": init["m.out.bias"]}
+    return {k: torch.tensor(np.ascontiguousarray(v), dtype=torch.float32) for k, v in state.items()}
+
+
 def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = TrainConfig(),
           name: str | None = None, log=print, checkpoint: str | Path | None = None,
           init: str | Path | None = None) -> dict:
     """Train on the corpus folders and write the ONNX model to ``out``; returns a report.
 
-    ``checkpoint``: where to save the torch weights after each epoch; ``init``: a checkpoint to
-    start from (fine-tuning: same architecture, its normalisation statistics are kept).
+    ``checkpoint``: where to save the torch weights after each epoch; ``init``: a checkpoint or
+    an ONNX model to start from (fine-tuning: same architecture, its normalisation statistics
+    are kept).
     """
     import torch
 
     t0 = time.time()
+    if init and str(init) == "shipped":
+        from .model import shipped_model_path
+        init = shipped_model_path()
+    if init and str(init).endswith(".onnx"):
+        # Fine-tuning keeps the model's architecture and features, whatever cfg said.
+        arch = onnx_architecture(init)
+        changed = {k: v for k, v in arch.items() if getattr(cfg, k) != v}
+        if changed:
+            log(f"fine-tuning {init}: using its " + ", ".join(sorted(changed)))
+        cfg = replace(cfg, **arch)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     corpora, val_ids, hours = [], [], 0.0
@@ -269,6 +318,13 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         raise ValueError("the corpus folders hold no training utterances")
     log(f"{len(corpora)} training and {len(val_ids)} validation utterances, {hours:.1f} h of audio")
 
+    fc = cfg.features
+    if fc.cmn_ms and not fc.cmn_init and not init:
+        # The running cepstral mean starts at the training voices' mean, so a stream's first
+        # seconds are normalised as training normalised them once the mean had settled.
+        raw = _clean_set(corpora, corpora, replace(fc, cmn_ms=0), 300, cfg.seed)
+        mfcc = np.concatenate([f[:, :fc.n_mfcc] for f, _ in raw])
+        cfg = replace(cfg, features=replace(fc, cmn_init=tuple(round(float(v), 4) for v in mfcc.mean(0))))
     # Normalisation statistics and class frequencies from a clean sample of the training set.
     sample = _clean_set(corpora, corpora, cfg.features, 300, cfg.seed)
     allf = np.concatenate([f for f, _ in sample])
@@ -279,7 +335,11 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
 
     model = _torch_model(cfg, mean, std)
     previous = None
-    if init:
+    if init and str(init).endswith(".onnx"):
+        model.load_state_dict(state_from_onnx(init, cfg))
+        from .model import VisemeModel
+        previous = VisemeModel(init).info.training or None
+    elif init:
         ck = torch.load(str(init), map_location="cpu")
         model.load_state_dict(ck["state"])
         previous = ck.get("report")

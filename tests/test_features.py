@@ -36,6 +36,19 @@ def test_chunking_with_mean_normalisation_is_exact(speech_16k):
     assert np.array_equal(_stream(speech_16k, [1, 333, 4000, 7], cfg), compute_features(speech_16k, cfg))
 
 
+def test_mean_normalisation_ignores_silence_and_survives_chunking(speech_16k):
+    """Silence does not move the running mean, however the stream is chunked around it."""
+    cfg = FeatureConfig(cmn_ms=2000, cmn_init=tuple([1.0] * 13))
+    gap = np.zeros(16000 * 3, np.float32)
+    audio = np.concatenate([speech_16k, gap, speech_16k])
+    offline = compute_features(audio, cfg)
+    assert np.array_equal(_stream(audio, [777, 16000, 5, 40000, 3], cfg), offline)
+    # The frames of the second utterance see the mean the first one left, not the silence's.
+    n = len(compute_features(speech_16k, cfg))
+    no_gap = compute_features(np.concatenate([speech_16k, speech_16k]), cfg)
+    np.testing.assert_allclose(offline[-n // 2:, :13], no_gap[-n // 2:, :13], atol=0.2)
+
+
 def test_silence_is_finite_and_low_energy():
     """Digital silence gives finite features with the lowest log-energy."""
     f = compute_features(np.zeros(16000, np.float32))
