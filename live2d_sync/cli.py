@@ -111,6 +111,7 @@ def cmd_train(args) -> int:
                       steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
+                      aux_phone_weight=args.aux_phone_weight,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init)
     return 0
@@ -204,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=3e-3)
     t.add_argument("--stream-start-prob", type=float, default=0.25,
                    help="share of training sequences that keep the stream's start")
+    t.add_argument("--aux-phone-weight", type=float, default=0.0,
+                   help="weight of a training-only loss on the phone itself (0 = off)")
     t.add_argument("--label-jitter-ms", type=float, default=0.0,
                    help="move each label boundary by up to this much at random (training only)")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")

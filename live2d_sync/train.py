@@ -25,9 +25,11 @@ from . import augment as aug
 from .corpus import load_utterance, read_manifest
 from .features import FeatureConfig, compute_features, hop_centres_ms
 from .model import META_PREFIX
-from .visemes import JOINT, JOINT_NAMES, N_JOINT, joint_segments, sample_segments
+from .visemes import JOINT, JOINT_NAMES, KNOWN_PHONES, N_JOINT, SILENCE, joint_segments, sample_segments, split_phone
 
 CLOSED_CLASS = JOINT.index(("M", "A"))
+# Targets of the auxiliary phone head: silence, then every phone the viseme tables know.
+AUX_PHONES = ("sil",) + tuple(sorted(KNOWN_PHONES))
 
 
 @dataclass
@@ -49,6 +51,10 @@ class TrainConfig:
     speed_range: tuple[float, float] = (0.88, 1.14)
     stream_start_prob: float = 0.25
     label_jitter_ms: float = 0.0
+    # Weight of an auxiliary loss on the phone itself (a training-only head, not exported):
+    # the visemes lump together phones that sound alike but look different (P, T and K are all
+    # "a stop"); asking for the phone makes the LSTM keep the cues that tell them apart.
+    aux_phone_weight: float = 0.0
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -72,6 +78,16 @@ def _labels(phones, n_hops: int, cfg: FeatureConfig, time_scale: float = 1.0,
     return sample_segments(segs, hop_centres_ms(n_hops, cfg) / 1000.0)
 
 
+def _phone_labels(phones, n_hops: int, cfg: FeatureConfig, time_scale: float = 1.0) -> np.ndarray:
+    """Index into AUX_PHONES at each hop's centre (0 for silence and gaps)."""
+    segs = []
+    for s, e, p in phones:
+        base, _ = split_phone(p)
+        if e > s and base not in SILENCE:
+            segs.append((s / time_scale, e / time_scale, AUX_PHONES.index(base)))
+    return sample_segments(segs, hop_centres_ms(n_hops, cfg) / 1000.0)
+
+
 def split_ids(rows: list[dict], val_share: float, seed: int) -> tuple[list[str], list[str]]:
     """Hold out whole sentences, so validation never hears a sentence any voice trained on."""
     sentences = sorted({r.get("sentence") or r["id"] for r in rows})
@@ -90,7 +106,7 @@ class _Examples:
         self.corpora = corpora
         self.cfg = cfg
 
-    def make(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def make(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         cfg, fc = self.cfg, self.cfg.features
         target = cfg.seq_hops * fc.hop
         pieces, segs, t = [], [], 0.0
@@ -115,16 +131,19 @@ class _Examples:
             audio = aug.gain_db(audio, rng.uniform(-20, 3))
         feats = compute_features(audio, fc)
         labels = _labels(segs, len(feats), fc, factor, cfg.label_jitter_ms, rng)
+        phone = _phone_labels(segs, len(feats), fc, factor)
         if len(feats) > cfg.seq_hops:
             # Some sequences keep the stream's true start (the window's zero padding, a fresh
             # state in silence), which a live stream always begins with.
             start = 0 if rng.random() < cfg.stream_start_prob else int(rng.integers(len(feats) - cfg.seq_hops + 1))
-            feats, labels = feats[start:start + cfg.seq_hops], labels[start:start + cfg.seq_hops]
+            cut = slice(start, start + cfg.seq_hops)
+            feats, labels, phone = feats[cut], labels[cut], phone[cut]
         elif len(feats) < cfg.seq_hops:
             pad = cfg.seq_hops - len(feats)
             feats = np.concatenate([feats, np.repeat(feats[-1:], pad, 0)])
             labels = np.concatenate([labels, np.full(pad, -1)])  # -1: ignored by the loss
-        return feats, labels
+            phone = np.concatenate([phone, np.full(pad, -1)])
+        return feats, labels, phone
 
 
 def _torch_model(cfg: TrainConfig, mean: np.ndarray, std: np.ndarray):
@@ -138,9 +157,15 @@ def _torch_model(cfg: TrainConfig, mean: np.ndarray, std: np.ndarray):
             self.register_buffer("std", torch.tensor(std, dtype=torch.float32))
             self.lstm = nn.LSTM(cfg.features.dim, cfg.hidden_size, cfg.num_layers, batch_first=True)
             self.out = nn.Linear(cfg.hidden_size, N_JOINT)
+            # Training only: forward() (what ONNX exports) never uses it.
+            self.aux = nn.Linear(cfg.hidden_size, len(AUX_PHONES)) if cfg.aux_phone_weight > 0 else None
+
+        def hidden(self, x, h0, c0):
+            y, (h, c) = self.lstm((x - self.mean) / self.std, (h0, c0))
+            return y, h, c
 
         def forward(self, x, h0, c0):
-            y, (h, c) = self.lstm((x - self.mean) / self.std, (h0, c0))
+            y, h, c = self.hidden(x, h0, c0)
             return self.out(y), h, c
 
     return VisemeLSTM()
@@ -155,8 +180,8 @@ class _StreamOfExamples(torch.utils.data.IterableDataset):
         info = torch.utils.data.get_worker_info()
         rng = np.random.default_rng([self.seed, info.id if info else 0, os.getpid()])
         while True:
-            x, y = self.ex.make(rng)
-            yield torch.from_numpy(x), torch.from_numpy(y.astype(np.int64))
+            x, y, phone = self.ex.make(rng)
+            yield torch.from_numpy(x), torch.from_numpy(y.astype(np.int64)), torch.from_numpy(phone.astype(np.int64))
 
 
 def _class_weights(label_counts: np.ndarray, cfg: TrainConfig) -> np.ndarray:
@@ -336,12 +361,14 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     model = _torch_model(cfg, mean, std)
     previous = None
     if init and str(init).endswith(".onnx"):
-        model.load_state_dict(state_from_onnx(init, cfg))
+        # strict=False: an ONNX model has no auxiliary head; a new one starts from scratch.
+        missing = model.load_state_dict(state_from_onnx(init, cfg), strict=False).missing_keys
+        assert all(k.startswith("aux.") for k in missing), missing
         from .model import VisemeModel
         previous = VisemeModel(init).info.training or None
     elif init:
         ck = torch.load(str(init), map_location="cpu")
-        model.load_state_dict(ck["state"])
+        model.load_state_dict(ck["state"], strict=cfg.aux_phone_weight == 0)
         previous = ck.get("report")
         log(f"initialised from {init}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -349,6 +376,7 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / total_steps))))
     loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32), ignore_index=-1)
+    aux_loss_fn = torch.nn.CrossEntropyLoss(ignore_index=-1)
     loader = torch.utils.data.DataLoader(_StreamOfExamples(_Examples(corpora, cfg), cfg.seed),
                                          batch_size=cfg.batch_size, num_workers=cfg.workers,
                                          persistent_workers=cfg.workers > 0)
@@ -360,10 +388,14 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     for epoch in range(cfg.epochs):
         te, losses = time.time(), []
         for _ in range(cfg.steps_per_epoch):
-            x, y = next(it)
-            logits, _, _ = model(x, h0, h0)
+            x, y, phone = next(it)
+            hid, _, _ = model.hidden(x, h0, h0)
             # Output t describes hop t - d: drop the first d outputs and the last d labels.
-            loss = loss_fn(logits[:, d:].reshape(-1, N_JOINT), y[:, : y.shape[1] - d].reshape(-1))
+            hid = hid[:, d:]
+            loss = loss_fn(model.out(hid).reshape(-1, N_JOINT), y[:, : y.shape[1] - d].reshape(-1))
+            if model.aux is not None:
+                loss = loss + cfg.aux_phone_weight * aux_loss_fn(
+                    model.aux(hid).reshape(-1, len(AUX_PHONES)), phone[:, : phone.shape[1] - d].reshape(-1))
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -106,3 +106,57 @@ def test_label_jitter_moves_boundaries_within_bounds():
         assert runs == [int(v) for i, v in enumerate(exact) if i == 0 or v != exact[i - 1]]
         changes = np.flatnonzero(np.diff(j)) + 1
         assert np.all(np.abs(changes - (np.flatnonzero(np.diff(exact)) + 1)) <= 2)
+
+
+def test_fine_tuning_starts_from_an_onnx_model_exactly():
+    """Weights read back from the shipped ONNX model give its probabilities in torch."""
+    from dataclasses import replace
+
+    from live2d_sync.model import shipped_model_path
+    from live2d_sync.train import onnx_architecture, state_from_onnx
+
+    path = shipped_model_path()
+    cfg = replace(TrainConfig(), **onnx_architecture(path))
+    model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
+    model.load_state_dict(state_from_onnx(path, cfg))
+    x = np.random.default_rng(3).standard_normal((1, 40, cfg.features.dim)).astype(np.float32)
+    onnx_model = VisemeModel(path)
+    want, _ = onnx_model.run(x, onnx_model.initial_state())
+    h = torch.zeros(1, 1, cfg.hidden_size)
+    logits, _, _ = model(torch.from_numpy(x), h, h.clone())
+    np.testing.assert_allclose(torch.softmax(logits, -1).detach().numpy(), want, atol=1e-5)
+    with pytest.raises(ValueError, match="hidden_size"):
+        state_from_onnx(path, replace(cfg, hidden_size=cfg.hidden_size + 1))
+
+
+def test_phone_labels_follow_the_phones():
+    """The auxiliary head's targets: each hop's phone, silence for pauses and gaps."""
+    from live2d_sync.train import AUX_PHONES, _phone_labels
+
+    phones = [(0.0, 0.05, "sil"), (0.05, 0.10, "P"), (0.10, 0.20, "AA1"), (0.25, 0.30, "T")]
+    got = [AUX_PHONES[i] for i in _phone_labels(phones, 32, TrainConfig().features)]
+    assert got[:5] == ["sil"] * 5 and got[5:10] == ["P"] * 5 and got[10:20] == ["AA"] * 10
+    assert got[20:25] == ["sil"] * 5 and got[25:30] == ["T"] * 5 and got[30:] == ["sil"] * 2
+    # Sped up by 2: the same phones in half the hops.
+    fast = [AUX_PHONES[i] for i in _phone_labels(phones, 16, TrainConfig().features, time_scale=2.0)]
+    assert fast[2:6] == ["P", "P", "P", "AA"]
+
+
+def test_fine_tune_with_phone_head_and_mean_normalisation(tiny_corpus, tmp_path):
+    """Mean normalisation starts from the training voices' mean; fine-tuning keeps the model's settings."""
+    from live2d_sync.features import FeatureConfig
+
+    cfg = TrainConfig(hidden_size=16, epochs=1, steps_per_epoch=2, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5, aux_phone_weight=0.5, features=FeatureConfig(cmn_ms=2000))
+    first = tmp_path / "first.onnx"
+    train([tiny_corpus], first, cfg, log=lambda *_: None)
+    feats = VisemeModel(first).info.features
+    assert feats.cmn_ms == 2000 and len(feats.cmn_init) == feats.n_mfcc
+    assert feats.cmn_init[0] < -5            # c0 of speech: the log of small mel energies
+    # The fine-tune asks for another size and no normalisation; the model's own settings win.
+    again = tmp_path / "again.onnx"
+    report = train([tiny_corpus], again, TrainConfig(hidden_size=99, epochs=1, steps_per_epoch=1, batch_size=2,
+                   seq_hops=200, workers=0, threads=1, val_sentences=0.5), init=first, log=lambda *_: None)
+    m = VisemeModel(again)
+    assert m.info.hidden_size == 16 and m.info.features == feats
+    assert report["init"] == str(first)
