@@ -71,7 +71,11 @@ def _labels(phones, n_hops: int, cfg: FeatureConfig, time_scale: float = 1.0,
         bounds = np.array([e for _, e, _ in segs[:-1]])
         lo = np.array([s for s, _, _ in segs[:-1]])
         hi = np.array([e for _, e, _ in segs[1:]])
-        moved = np.clip(bounds + rng.uniform(-jitter_ms, jitter_ms, len(bounds)) / 1000.0, lo, hi)
+        shift = rng.uniform(-jitter_ms, jitter_ms, len(bounds)) / 1000.0
+        # A closure's edges stay put: at 40-80 ms, a closure shifted by the jitter would lose
+        # half its frames, and closures are what the model finds worst.
+        closed = np.array([a == CLOSED_CLASS or b == CLOSED_CLASS for (_, _, a), (_, _, b) in zip(segs, segs[1:])])
+        moved = np.clip(bounds + np.where(closed, 0.0, shift), lo, hi)
         starts = np.concatenate([[segs[0][0]], moved])
         ends = np.concatenate([moved, [segs[-1][1]]])
         segs = [(a, b, j) for a, b, (_, _, j) in zip(starts, ends, segs)]

@@ -93,19 +93,24 @@ def test_shipped_model_metadata():
 
 
 def test_label_jitter_moves_boundaries_within_bounds():
-    """Jittered labels keep the phone order and move each boundary by at most the jitter."""
+    """Jittered labels keep the phone order, move each boundary by at most the jitter, and
+    leave a closure's edges where they are."""
     from live2d_sync.features import FeatureConfig
-    from live2d_sync.train import _labels
+    from live2d_sync.train import CLOSED_CLASS, _labels
 
-    phones = [(0.0, 0.1, "sil"), (0.1, 0.16, "M"), (0.16, 0.3, "AA1"), (0.3, 0.4, "sil")]
-    exact = _labels(phones, 40, FeatureConfig())
+    phones = [(0.0, 0.1, "sil"), (0.1, 0.16, "M"), (0.16, 0.3, "AA1"), (0.3, 0.36, "T"), (0.36, 0.5, "sil")]
+    exact = _labels(phones, 50, FeatureConfig())
     rng = np.random.default_rng(0)
+    moved = 0
     for _ in range(20):
-        j = _labels(phones, 40, FeatureConfig(), 1.0, 20.0, rng)
+        j = _labels(phones, 50, FeatureConfig(), 1.0, 20.0, rng)
         runs = [int(v) for i, v in enumerate(j) if i == 0 or v != j[i - 1]]
         assert runs == [int(v) for i, v in enumerate(exact) if i == 0 or v != exact[i - 1]]
         changes = np.flatnonzero(np.diff(j)) + 1
         assert np.all(np.abs(changes - (np.flatnonzero(np.diff(exact)) + 1)) <= 2)
+        assert np.array_equal(j == CLOSED_CLASS, exact == CLOSED_CLASS)
+        moved += not np.array_equal(j, exact)
+    assert moved >= 15
 
 
 def test_fine_tuning_starts_from_an_onnx_model_exactly():
