@@ -34,6 +34,10 @@ def _timeline(args):
         cfg = replace(cfg, noise_filter=False)
     if getattr(args, "no_rest_on_silence", False):
         cfg = replace(cfg, rest_on_silence=False)
+    if getattr(args, "closed_gain", None) is not None:
+        if args.closed_gain <= 0:
+            raise SystemExit("live2d-sync: error: --closed-gain must be above 0")
+        cfg = replace(cfg, closed_gain=args.closed_gain)
     return cfg
 
 
@@ -43,6 +47,9 @@ def _add_timeline_options(p) -> None:
                    help="shortest time a shape is shown (default 50; 0 turns the hold off; the paper's is 83)")
     g.add_argument("--no-noise-filter", action="store_true", help="take every per-hop change of shape")
     g.add_argument("--no-rest-on-silence", action="store_true", help="let the model decide in silence too")
+    g.add_argument("--closed-gain", type=float, default=None,
+                   help="scale the closed mouth's probability: above 1 finds more closures and more false "
+                        "ones (default: the factor stored with the model)")
 
 
 def cmd_export(args) -> int:
@@ -141,6 +148,24 @@ def cmd_corpus_label(args) -> int:
     return 0
 
 
+def cmd_average(args) -> int:
+    try:
+        from .train import average_onnx, ensemble_onnx
+    except ImportError as e:
+        return _fail(f"combining models needs the 'train' extra: pip install -e '.[train]' ({e})")
+    try:
+        if args.combine == "average":
+            average_onnx(args.models, args.output, args.name, args.weights, args.closed_gain)
+        else:
+            ensemble_onnx(args.models, args.output, args.name,
+                          1.0 if args.closed_gain is None else args.closed_gain, args.weights)
+    except (ValueError, OSError) as e:
+        return _fail(str(e))
+    what = "weights averaged" if args.combine == "average" else "an ensemble"
+    print(f"wrote {args.output}: {len(args.models)} models, {what}")
+    return 0
+
+
 def cmd_model(args) -> int:
     import json
 
@@ -233,6 +258,17 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("-o", "--output", required=True)
     lb.add_argument("-q", "--quiet", action="store_true")
     lb.set_defaults(func=cmd_corpus_label)
+
+    for cmd, helptext in (("average", "average the weights of models fine-tuned from one model"),
+                          ("ensemble", "one model that runs several and averages their probabilities")):
+        a = sub.add_parser(cmd, help=helptext)
+        a.add_argument("models", nargs="+")
+        a.add_argument("-o", "--output", required=True)
+        a.add_argument("--name", default=None)
+        a.add_argument("--weights", type=float, nargs="+", default=None, help="one per model (default equal)")
+        a.add_argument("--closed-gain", type=float, default=None,
+                       help="closure factor stored with the model (the timeline's default for it)")
+        a.set_defaults(func=cmd_average, combine=cmd)
 
     m = sub.add_parser("model", help="show the model's settings, lookahead and training record")
     m.add_argument("--model")

@@ -105,6 +105,7 @@ class LipSync:
         self._to_set = joint_to_set_matrix(mouth_set)
         self._to_canon = joint_to_set_matrix("canonical")
         self._closed_index = self.names.index(CLOSED[mouth_set])
+        self._closed_gain = info.closed_gain if timeline.closed_gain is None else timeline.closed_gain
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
         self._features = FeatureStream(info.features)
         self._rest = RestOnSilence(timeline)
@@ -170,8 +171,8 @@ class LipSync:
         hop_energy = energy[:n]
         self._energy = [energy[n:]]
         set_probs = probs @ self._to_set
-        if self.timeline.closed_gain != 1.0:
-            set_probs[:, self._closed_index] *= self.timeline.closed_gain
+        if self._closed_gain != 1.0:
+            set_probs[:, self._closed_index] *= self._closed_gain
         labels = set_probs.argmax(axis=1)
         labels = self._rest(labels, hop_energy)
         return labels, (probs @ self._to_canon).astype(np.float32), hop_energy

@@ -28,9 +28,15 @@ class ModelInfo:
     features: FeatureConfig
     classes: tuple[str, ...]        # joint class names, in output order
     delay_hops: int                 # the output at step t describes hop t - delay_hops
-    hidden_size: int
+    hidden_size: int                # width of the recurrent state (all members' units together)
     num_layers: int
     training: dict                  # how the model was made (corpus, epochs, time), for reports
+    # The closed mouth's probability is scaled by this before each decision, unless the
+    # timeline says otherwise: the model's closures are as likely as its training made them,
+    # and this is the factor measured to balance found against false closures for it.
+    closed_gain: float = 1.0
+    # An ensemble's member LSTMs (units of each); one entry for a single model.
+    members: tuple[int, ...] = ()
 
 
 def shipped_model_path() -> Path:
@@ -61,6 +67,9 @@ class VisemeModel:
                 hidden_size=int(meta[META_PREFIX + "hidden_size"]),
                 num_layers=int(meta[META_PREFIX + "num_layers"]),
                 training=json.loads(meta.get(META_PREFIX + "training", "{}")),
+                closed_gain=float(meta.get(META_PREFIX + "closed_gain", "1.0")),
+                members=tuple(json.loads(meta.get(META_PREFIX + "members", "[]"))) or
+                (int(meta[META_PREFIX + "hidden_size"]),),
             )
         except KeyError as e:
             raise ValueError(f"{self.path} is not a live2d-sync model (metadata {e} missing)") from None

@@ -28,10 +28,9 @@ class TimelineConfig:
     # voice: -60 dBFS RMS is quieter than breath noise on a close mic and louder than digital
     # silence, so only true silence and very quiet rooms fall under it.
     silence_log_energy: float = float(np.log(400 * (10 ** (-60 / 20)) ** 2))
-    # Scales the closed mouth's probability before the per-hop decision. Training weights
-    # closures up so the model learns to find them; this undoes part of that bias at decision
-    # time, trading closure recall against false closures.
-    closed_gain: float = 1.0
+    # Scales the closed mouth's probability before the per-hop decision, trading closure
+    # recall against false closures. None: the factor stored with the model (measured for it).
+    closed_gain: float | None = None
     noise_filter: bool = True
     # The paper's filter: a new viseme counts once it holds for 3 predictions (30 ms). Shorter
     # flickers are the model hesitating between neighbours, not the mouth moving.

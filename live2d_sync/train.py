@@ -235,43 +235,110 @@ def evaluate_hops(model, data, delay: int) -> dict:
     return dict(joint=ok / n, canonical=okc / n, rhubarb=okr / n, closed_recall=closed_hit / max(1, closed))
 
 
-def export_onnx(model, cfg: TrainConfig, path: str | Path, name: str, training: dict) -> None:
-    """Write the ONNX model: softmax probabilities out, LSTM state as explicit inputs/outputs."""
+def _write_onnx(module, dim: int, state_size: int, path: str | Path, meta: dict) -> None:
+    """Export ``module(features, h0, c0) -> (probabilities, h, c)`` with metadata."""
     import onnx
     import torch
 
-    class Exported(torch.nn.Module):
-        def __init__(self, m):
-            super().__init__()
-            self.m = m
-
-        def forward(self, features, h0, c0):
-            logits, h, c = self.m(features, h0, c0)
-            return torch.softmax(logits, -1), h, c
-
-    model.eval()
-    ex = Exported(model)
-    x = torch.zeros(1, 5, cfg.features.dim)
-    h = torch.zeros(cfg.num_layers, 1, cfg.hidden_size)
+    module.eval()
+    x = torch.zeros(1, 5, dim)
+    h = torch.zeros(1, 1, state_size)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.onnx")
-    torch.onnx.export(ex, (x, h, h.clone()), str(tmp), input_names=["features", "h0", "c0"],
+    torch.onnx.export(module, (x, h, h.clone()), str(tmp), input_names=["features", "h0", "c0"],
                       output_names=["probabilities", "h", "c"], opset_version=17, dynamo=False,
                       dynamic_axes={"features": {0: "batch", 1: "time"}, "h0": {1: "batch"},
                                     "c0": {1: "batch"}, "probabilities": {0: "batch", 1: "time"},
                                     "h": {1: "batch"}, "c": {1: "batch"}})
     m = onnx.load(str(tmp))
-    meta = {"name": name, "features": cfg.features.to_json(), "classes": json.dumps(list(JOINT_NAMES)),
-            "delay_hops": str(cfg.delay_hops), "hidden_size": str(cfg.hidden_size),
-            "num_layers": str(cfg.num_layers), "train_config": json.dumps(asdict(cfg), default=str),
-            "training": json.dumps(training)}
     for k, v in meta.items():
         p = m.metadata_props.add()
         p.key, p.value = META_PREFIX + k, v
     onnx.save(m, str(path))
     tmp.unlink()
+
+
+class _Softmaxed(torch.nn.Module):
+    def __init__(self, m):
+        super().__init__()
+        self.m = m
+
+    def forward(self, features, h0, c0):
+        logits, h, c = self.m(features, h0, c0)
+        return torch.softmax(logits, -1), h, c
+
+
+class _Ensemble(torch.nn.Module):
+    """Member LSTMs side by side: their probabilities averaged, their states concatenated."""
+
+    def __init__(self, members, weights):
+        super().__init__()
+        self.members = torch.nn.ModuleList(members)
+        self.sizes = [m.lstm.hidden_size for m in members]
+        self.weights = [float(w) for w in weights]
+
+    def forward(self, features, h0, c0):
+        hs, cs = torch.split(h0, self.sizes, dim=2), torch.split(c0, self.sizes, dim=2)
+        probs, h_out, c_out = 0.0, [], []
+        for m, w, h, c in zip(self.members, self.weights, hs, cs):
+            logits, h2, c2 = m(features, h.contiguous(), c.contiguous())
+            probs = probs + w * torch.softmax(logits, -1)
+            h_out.append(h2)
+            c_out.append(c2)
+        return probs, torch.cat(h_out, 2), torch.cat(c_out, 2)
+
+
+def export_onnx(model, cfg: TrainConfig, path: str | Path, name: str, training: dict,
+                closed_gain: float = 1.0) -> None:
+    """Write the ONNX model: softmax probabilities out, LSTM state as explicit inputs/outputs."""
+    meta = {"name": name, "features": cfg.features.to_json(), "classes": json.dumps(list(JOINT_NAMES)),
+            "delay_hops": str(cfg.delay_hops), "hidden_size": str(cfg.hidden_size),
+            "num_layers": str(cfg.num_layers), "train_config": json.dumps(asdict(cfg), default=str),
+            "training": json.dumps(training), "closed_gain": repr(float(closed_gain))}
+    _write_onnx(_Softmaxed(model), cfg.features.dim, cfg.hidden_size, path, meta)
     model.train()
+
+
+def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = None,
+                  closed_gain: float = 1.0, weights: list[float] | None = None) -> None:
+    """One ONNX model that runs several models on the same features and averages them.
+
+    Models trained apart make different mistakes on voices unlike their training voices, so
+    their mean is right more often than either (measured in the README). The members must
+    share features and delay; the state is their states side by side, so the engine runs an
+    ensemble exactly as it runs one model.
+    """
+    if len(paths) < 2:
+        raise ValueError("an ensemble needs at least two models")
+    archs = [onnx_architecture(p) for p in paths]
+    for p, a in zip(paths[1:], archs[1:]):
+        for k in ("features", "delay_hops", "num_layers"):
+            if a[k] != archs[0][k]:
+                raise ValueError(f"{p} has another {k} than {paths[0]}; ensemble members must share it")
+    weights = list(weights) if weights else [1.0] * len(paths)
+    if len(weights) != len(paths) or min(weights) <= 0:
+        raise ValueError("give one positive weight per model")
+    weights = [w / sum(weights) for w in weights]
+    members, records = [], []
+    for p, a in zip(paths, archs):
+        cfg = replace(TrainConfig(), **a)
+        m = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
+        m.load_state_dict(state_from_onnx(p, cfg), strict=False)
+        members.append(m)
+        from .model import VisemeModel
+        info = VisemeModel(p).info
+        records.append({"model": Path(p).name, "name": info.name, "hidden_size": info.hidden_size,
+                        "training": info.training})
+    sizes = [a["hidden_size"] for a in archs]
+    first = replace(TrainConfig(), **archs[0])
+    meta = {"name": name or Path(out).stem, "features": first.features.to_json(),
+            "classes": json.dumps(list(JOINT_NAMES)), "delay_hops": str(first.delay_hops),
+            "hidden_size": str(sum(sizes)), "num_layers": "1", "members": json.dumps(sizes),
+            "training": json.dumps({"ensemble": records, "weights": weights,
+                                    "created": time.strftime("%Y-%m-%d")}),
+            "closed_gain": repr(float(closed_gain))}
+    _write_onnx(_Ensemble(members, weights), first.features.dim, sum(sizes), out, meta)
 
 
 def onnx_architecture(path: str | Path) -> dict:
@@ -282,6 +349,8 @@ def onnx_architecture(path: str | Path) -> dict:
     meta = {p.key[len(META_PREFIX):]: p.value for p in m.metadata_props if p.key.startswith(META_PREFIX)}
     if "hidden_size" not in meta:
         raise ValueError(f"{path} is not a live2d-sync model (no {META_PREFIX}hidden_size metadata)")
+    if len(json.loads(meta.get("members", "[]"))) > 1:
+        raise ValueError(f"{path} is an ensemble; fine-tune or average its members instead")
     return dict(hidden_size=int(meta["hidden_size"]), num_layers=int(meta["num_layers"]),
                 delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
 
@@ -310,6 +379,60 @@ def state_from_onnx(path: str | Path, cfg: TrainConfig) -> dict:
              "lstm.bias_ih_l0": order(b[0, :4 * hsz]), "lstm.bias_hh_l0": order(b[0, 4 * hsz:]),
              "out.weight": init[matmul.input[1]].T, "out.bias": init["m.out.bias"]}
     return {k: torch.tensor(np.ascontiguousarray(v), dtype=torch.float32) for k, v in state.items()}
+
+
+def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = None,
+                 weights: list[float] | None = None, closed_gain: float | None = None) -> None:
+    """Average the weights of models fine-tuned from one model (a "model soup").
+
+    Fine-tunes of one starting point stay in one basin of the loss, so their mean is a model
+    too, and usually a better one than each (it averages out what each run overfitted); it
+    costs nothing at inference, unlike running them all. Models trained from different starts
+    do not average: their units are in different orders. The normalisation statistics tell
+    the two apart (fine-tuning keeps them), so they must be equal.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    if len(paths) < 2:
+        raise ValueError("averaging needs at least two models")
+    share = np.array(weights if weights else [1.0] * len(paths), dtype=np.float64)
+    if len(share) != len(paths) or share.min() <= 0:
+        raise ValueError("give one positive weight per model")
+    share /= share.sum()
+    models = [onnx.load(str(p)) for p in paths]
+    archs = [onnx_architecture(p) for p in paths]
+    for p, a in zip(paths[1:], archs[1:]):
+        if a != archs[0]:
+            raise ValueError(f"{p} has other settings than {paths[0]}; only fine-tunes of one model average")
+    tensors = [{i.name: numpy_helper.to_array(i) for i in m.graph.initializer} for m in models]
+    for p, t in zip(paths[1:], tensors[1:]):
+        if t.keys() != tensors[0].keys() or any(not np.array_equal(t[k], tensors[0][k]) for k in ("m.mean", "m.std")):
+            raise ValueError(f"{p} was not fine-tuned from the same model as {paths[0]} "
+                             f"(its normalisation statistics differ)")
+    base = models[0]
+    for init in base.graph.initializer:
+        mean = sum(w * t[init.name].astype(np.float64) for w, t in zip(share, tensors))
+        init.CopyFrom(numpy_helper.from_array(mean.astype(tensors[0][init.name].dtype), init.name))
+    meta = {p.key: p for p in base.metadata_props}
+    records = []
+    for p, m in zip(paths, models):
+        md = {q.key: q.value for q in m.metadata_props}
+        rec = json.loads(md.get(META_PREFIX + "training", "{}"))
+        records.append({"model": Path(p).name, "name": md.get(META_PREFIX + "name"),
+                        **{k: rec.get(k) for k in ("corpus", "steps", "wall_s", "init", "final") if k in rec}})
+    meta[META_PREFIX + "name"].value = name or Path(out).stem
+    meta[META_PREFIX + "training"].value = json.dumps({"averaged": records, "weights": share.tolist(),
+                                                        "created": time.strftime("%Y-%m-%d")})
+    if closed_gain is not None:
+        if META_PREFIX + "closed_gain" not in meta:
+            q = base.metadata_props.add()
+            q.key = META_PREFIX + "closed_gain"
+            meta[q.key] = q
+        meta[META_PREFIX + "closed_gain"].value = repr(float(closed_gain))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(base, str(out))
 
 
 def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = TrainConfig(),

@@ -68,3 +68,24 @@ def test_timeline_passes_are_switchable(tmp_path, speech_wav):
     default = changes()
     assert changes("--no-noise-filter") >= default
     assert changes("--min-hold-ms", "125") <= default
+
+
+def test_closure_factor_flag(tmp_path, speech_wav):
+    """--closed-gain above 1 closes the mouth more often; a factor of 0 or less is refused."""
+    def closed(*opts):
+        out = tmp_path / "c.json"
+        r = run("export", speech_wav, "-o", out, "-q", "--mouth-set", "rhubarb", *opts)
+        assert r.returncode == 0, r.stderr
+        return sum(c["end"] - c["start"] for c in json.loads(out.read_text())["mouthCues"] if c["value"] == "A")
+
+    assert closed("--closed-gain", "5") > closed("--closed-gain", "0.5")
+    r = run("export", speech_wav, "-o", tmp_path / "x.json", "--closed-gain", "0")
+    assert r.returncode != 0 and "--closed-gain" in r.stderr
+
+
+def test_combining_models_needs_two(tmp_path):
+    from live2d_sync.model import shipped_model_path
+
+    for cmd in ("average", "ensemble"):
+        r = run(cmd, shipped_model_path(), "-o", tmp_path / "x.onnx")
+        assert r.returncode != 0 and "at least two" in r.stderr

@@ -116,3 +116,27 @@ def test_batched_streams_equal_their_own_pushes(speech_16k):
     for i, ls in enumerate(streams):
         got[i] += ls.flush()
         assert [f.to_dict() for f in got[i]] == [f.to_dict() for f in solo[i]]
+
+
+def test_closure_factor_comes_with_the_model_unless_the_timeline_sets_one(speech_16k, tmp_path):
+    """A model's stored closure factor sets how readily it closes the mouth; an explicit one wins."""
+    onnx = pytest.importorskip("onnx")
+    from live2d_sync.model import VisemeModel, shipped_model_path
+    from live2d_sync.timeline import TimelineConfig
+
+    m = onnx.load(str(shipped_model_path()))
+    for p in m.metadata_props:
+        if p.key == "live2d_sync.closed_gain":
+            p.value = "20.0"
+    if not any(p.key == "live2d_sync.closed_gain" for p in m.metadata_props):
+        q = m.metadata_props.add()
+        q.key, q.value = "live2d_sync.closed_gain", "20.0"
+    eager = tmp_path / "eager.onnx"
+    onnx.save(m, str(eager))
+    closed = lambda t: int((t.viseme == t.names.index("A")).sum())  # noqa: E731
+    base = track_samples(speech_16k, 16000, 24, "rhubarb")
+    more = track_samples(speech_16k, 16000, 24, "rhubarb", model=VisemeModel(eager))
+    same = track_samples(speech_16k, 16000, 24, "rhubarb", model=VisemeModel(eager),
+                         timeline=TimelineConfig(closed_gain=VisemeModel().info.closed_gain))
+    assert closed(more) > closed(base)
+    assert np.array_equal(same.viseme, base.viseme)

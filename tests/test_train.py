@@ -165,3 +165,67 @@ def test_fine_tune_with_phone_head_and_mean_normalisation(tiny_corpus, tmp_path)
     m = VisemeModel(again)
     assert m.info.hidden_size == 16 and m.info.features == feats
     assert report["init"] == str(first)
+
+
+@pytest.fixture(scope="module")
+def two_tiny_models(tiny_corpus, tmp_path_factory):
+    """Two tiny models trained from one start (so they can be averaged as well as ensembled)."""
+    d = tmp_path_factory.mktemp("models")
+    cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=2, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5)
+    train([tiny_corpus], d / "start.onnx", cfg, log=lambda *_: None)
+    for seed in (1, 2):
+        train([tiny_corpus], d / f"ft{seed}.onnx", TrainConfig(**{**cfg.__dict__, "seed": seed}),
+              init=d / "start.onnx", log=lambda *_: None)
+    return d / "ft1.onnx", d / "ft2.onnx"
+
+
+def _probs(path, x):
+    m = VisemeModel(path)
+    p, _ = m.run(x, m.initial_state(len(x)))
+    return p
+
+
+def test_ensemble_averages_its_members_and_streams_like_one_model(two_tiny_models, tmp_path, speech_16k):
+    """An ensemble's output is its members' mean; the engine streams it as it streams one model."""
+    from live2d_sync.train import ensemble_onnx
+
+    a, b = two_tiny_models
+    out = tmp_path / "ens.onnx"
+    ensemble_onnx([a, b], out, closed_gain=1.3)
+    x = np.random.default_rng(0).standard_normal((2, 50, 28)).astype(np.float32)
+    np.testing.assert_allclose(_probs(out, x), (_probs(a, x) + _probs(b, x)) / 2, atol=1e-6)
+    m = VisemeModel(out)
+    assert m.info.members == (12, 12) and m.info.hidden_size == 24 and m.info.closed_gain == 1.3
+    assert [r["model"] for r in m.info.training["ensemble"]] == [a.name, b.name]
+    # Streaming in chunks equals one pass over the file.
+    ls = LipSync(model=m)
+    streamed = [f.viseme for i in range(0, len(speech_16k), 1234) for f in ls.push(speech_16k[i:i + 1234])]
+    streamed += [f.viseme for f in ls.flush()]
+    ls.reset()
+    whole = [f.viseme for f in ls.push(speech_16k) + ls.flush()]
+    assert streamed == whole and len(set(whole)) > 1
+    with pytest.raises(ValueError, match="ensemble"):
+        train([], tmp_path / "x.onnx", TrainConfig(), init=out)
+
+
+def test_weight_average_of_fine_tunes(two_tiny_models, tiny_corpus, tmp_path):
+    """Averaging weights gives each tensor's mean; models from other starts are refused."""
+    import onnx
+    from onnx import numpy_helper
+
+    from live2d_sync.train import average_onnx
+
+    a, b = two_tiny_models
+    out = tmp_path / "soup.onnx"
+    average_onnx([a, b], out, weights=[3, 1], closed_gain=1.2)
+    t = [{i.name: numpy_helper.to_array(i) for i in onnx.load(str(p)).graph.initializer} for p in (a, b, out)]
+    for k in t[0]:
+        np.testing.assert_allclose(t[2][k], 0.75 * t[0][k] + 0.25 * t[1][k], atol=1e-6)
+    assert VisemeModel(out).info.closed_gain == 1.2
+    other = tmp_path / "other.onnx"
+    cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=1, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5, seed=7)
+    train([tiny_corpus], other, cfg, log=lambda *_: None)
+    with pytest.raises(ValueError, match="normalisation"):
+        average_onnx([a, other], tmp_path / "bad.onnx")
