@@ -96,13 +96,14 @@ def write_frames(track: Track, f: TextIO) -> None:
             "fps": track.fps, "mouth_set": track.mouth_set}
     f.write(json.dumps(head)[:-1] + ', "frames": [\n')
     names = [json.dumps(n) for n in track.names]
-    keys = [json.dumps(n) + ": " for n in CANONICAL]
+    # One format string per entry (json.dumps per entry was most of an export's time). "{:.4f}"
+    # rounds correctly, as round(v, 4) in Frame.to_dict does, so the file's numbers read back
+    # equal to a live stream's.
+    row = ", ".join(json.dumps(n) + ": {:.4f}" for n in CANONICAL)
     probs = track.probabilities.tolist()
     intensity = track.intensity.tolist()
-    # Formatted by hand (json.dumps per entry is most of an export's time); the values are
-    # Python's round() of the same numbers Frame.to_dict gives, so stream and file agree.
     for k in range(len(track.viseme)):
-        p = ", ".join(k_ + repr(round(v, 4)) for k_, v in zip(keys, probs[k]))
+        p = row.format(*probs[k])
         sep = ",\n" if k else ""
         f.write(f'{sep}{{"frame": {k}, "t": {round((k + 0.5) / track.fps, 6)!r}, '
                 f'"viseme": {names[track.viseme[k]]}, "probabilities": {{{p}}}, '

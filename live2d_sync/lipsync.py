@@ -25,6 +25,19 @@ INTENSITY_RANGE_DB = 40.0
 # The recent peak decays this fast, so a loud laugh does not shrink the mouth for minutes.
 PEAK_DECAY_DB_PER_S = 3.0
 _DB_PER_LOG = 10.0 / np.log(10.0)   # log-energy (natural log of power) -> dB
+# After this long below the silence level the LSTM starts afresh, as a new stream does: a
+# sentence this far back no longer shapes the mouth (the model trains on stream starts in
+# silence, so a fresh state there is familiar), and cutting a file at its pauses lets the
+# offline path run the pieces side by side through the LSTM, at half the CPU per step.
+STATE_RESET_QUIET_MS = 300
+# The offline path batches the pieces of this many hops of audio at a time (5 minutes: 3
+# MB of features), so memory stays flat on files of hours.
+BATCH_HOPS = 30000
+# Pieces run side by side, up to this many at once (ONNX Runtime's LSTM gains nothing past 4).
+BATCH_ROWS = 16
+# Steps per model call in the fast path: longer calls cost no less per step, and ONNX Runtime
+# keeps memory for the largest call it has seen (16 rows x 512 steps of outputs: a few MB).
+CALL_STEPS = 512
 
 
 @dataclass(frozen=True)
@@ -106,6 +119,8 @@ class LipSync:
         self._to_canon = joint_to_set_matrix("canonical")
         self._closed_index = self.names.index(CLOSED[mouth_set])
         self._closed_gain = info.closed_gain if timeline.closed_gain is None else timeline.closed_gain
+        self._reset_hops = STATE_RESET_QUIET_MS // info.features.hop_ms
+        self._quiet_level = timeline.silence_log_energy
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
         self._features = FeatureStream(info.features)
         self._rest = RestOnSilence(timeline)
@@ -131,6 +146,7 @@ class LipSync:
         self._filter.reset()
         self._hold.reset()
         self._state = self.model.initial_state(1)
+        self._quiet_run = 0           # feature frames below the silence level, up to now
         self._samples_in = 0          # at the input rate
         self._samples_model = 0       # at the model rate
         self._steps = 0               # feature frames through the model
@@ -149,6 +165,73 @@ class LipSync:
 
     # --- hop level -------------------------------------------------------------------------
 
+    def _reset_points(self, feats: np.ndarray) -> list[int]:
+        """Offsets in ``feats`` before which the LSTM state is reset: once per pause, when it
+        has lasted ``STATE_RESET_QUIET_MS``. Advances the pause count, so call it once per frame."""
+        quiet = feats[:, LOG_ENERGY_INDEX] < self._quiet_level
+        n = len(quiet)
+        if not n:
+            return []
+        # Index of the last loud frame before each position (the carried run counts as quiet
+        # frames just before this block).
+        idx = np.where(~quiet, np.arange(n), -1 - self._quiet_run)
+        last_loud = np.maximum.accumulate(np.concatenate([[-1 - self._quiet_run], idx]))
+        run_before = np.arange(n + 1) - 1 - last_loud       # quiet frames just before step i
+        self._quiet_run = int(run_before[n])
+        return [int(i) for i in np.flatnonzero(run_before[:n] == self._reset_hops)]
+
+    def _run_model(self, feats: np.ndarray) -> np.ndarray:
+        """The model over feature frames, resetting the state at long pauses; (n, classes)."""
+        outs, start = [], 0
+        cuts = self._reset_points(feats)
+        for cut in cuts + [len(feats)]:
+            if cut > start:
+                probs, self._state = self.model.run(feats[None, start:cut], self._state)
+                outs.append(probs[0])
+            if cut < len(feats):
+                self._state = self.model.initial_state(1)
+            start = cut
+        return np.concatenate(outs) if outs else np.zeros((0, len(self.model.info.classes)), np.float32)
+
+    def _run_pieces(self, pieces: list[tuple[np.ndarray, bool]]) -> list[FrameBlock]:
+        """Offline fast path: consecutive pieces of the stream's features, each flagged when it
+        starts after a reset, run through the model side by side.
+
+        Up to ``BATCH_ROWS`` pieces run at once, each with its own state; a call runs as many
+        steps as the nearest end of a piece, so no row is ever padded and every piece ends
+        exactly, and a finished piece's row is taken by the next. The first piece continues
+        the stream's state and the last leaves its state for what follows. A row's values do
+        not depend on its batch or on how its steps are split into calls.
+        """
+        n_classes = len(self.model.info.classes)
+        outs: list[list[np.ndarray]] = [[] for _ in pieces]
+        todo = [i for i, (f, _) in enumerate(pieces) if len(f)]
+        last = len(pieces) - 1
+        active: list[list] = []          # [piece, offset, h, c]
+        while todo or active:
+            while todo and len(active) < BATCH_ROWS:
+                i = todo.pop(0)
+                h, c = self._state if i == 0 and not pieces[i][1] else self.model.initial_state(1)
+                active.append([i, 0, h, c])
+            steps = min([CALL_STEPS] + [len(pieces[a[0]][0]) - a[1] for a in active])
+            x = np.stack([pieces[a[0]][0][a[1]:a[1] + steps] for a in active])
+            probs, (h, c) = self.model.run(x, (np.concatenate([a[2] for a in active], axis=1),
+                                               np.concatenate([a[3] for a in active], axis=1)))
+            still = []
+            for r, a in enumerate(active):
+                outs[a[0]].append(probs[r])
+                a[1] += steps
+                a[2], a[3] = h[:, r:r + 1].copy(), c[:, r:r + 1].copy()
+                if a[1] < len(pieces[a[0]][0]):
+                    still.append(a)
+                elif a[0] == last:
+                    self._state = (a[2], a[3])
+            active = still
+        if pieces[last][1] and not len(pieces[last][0]):
+            self._state = self.model.initial_state(1)   # a reset with nothing after it yet
+        probs = [np.concatenate(o) if o else np.zeros((0, n_classes), np.float32) for o in outs]
+        return [self.frames_from(f, p) for (f, _), p in zip(pieces, probs)]
+
     def _model_step(self, feats: np.ndarray, probs: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Feature frames -> (set labels, canonical probs, log-energy) of the hops they finish.
@@ -159,8 +242,7 @@ class LipSync:
         if not len(feats):
             return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros(0)
         if probs is None:
-            probs, self._state = self.model.run(feats[None], self._state)
-            probs = probs[0]
+            probs = self._run_model(feats)
         energy = np.concatenate(self._energy + [feats[:, LOG_ENERGY_INDEX].astype(np.float64)])
         first = self._steps
         self._steps += len(feats)
@@ -362,9 +444,13 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
     for idx in by_model.values():
         model = streams[idx[0]][0].model
         probs = {i: [] for i in idx}
+        resets = {i: set(streams[i][0]._reset_points(feats[i])) for i in idx}
         longest = max(len(feats[i]) for i in idx)
         for t in range(longest):
             rows = [i for i in idx if len(feats[i]) > t]
+            for i in rows:
+                if t in resets[i]:
+                    streams[i][0]._state = model.initial_state(1)
             x = np.stack([feats[i][t] for i in rows])[:, None, :]
             h = np.concatenate([streams[i][0]._state[0] for i in rows], axis=1)
             c = np.concatenate([streams[i][0]._state[1] for i in rows], axis=1)
@@ -383,8 +469,39 @@ def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, 
                   model=None, timeline: TimelineConfig = TimelineConfig(), name: str = "") -> Track:
     """Track of in-memory audio (mono float32)."""
     ls = LipSync(sample_rate, fps, mouth_set, model, timeline)
-    blocks = [ls.push_block(samples), ls.flush_block()]
-    return _track(ls, FrameBlock.concat(blocks), name)
+    return _track(ls, FrameBlock.concat(_offline_blocks(ls, [samples])), name)
+
+
+def _offline_blocks(ls: LipSync, blocks) -> list[FrameBlock]:
+    """Feed audio blocks through ``ls`` as a stream would, but batch the LSTM over the pieces
+    between long pauses; gives exactly the stream's frames (the tests hold it to that)."""
+    out: list[FrameBlock] = []
+    pieces: list[tuple[list[np.ndarray], bool]] = []
+    pending = 0
+    for b in blocks:
+        feats = ls.features_for(b)
+        start = 0
+        cuts = ls._reset_points(feats)
+        for cut in cuts + [len(feats)]:
+            if cut > start:
+                if not pieces:
+                    pieces.append(([], False))
+                pieces[-1][0].append(feats[start:cut])
+            if cut < len(feats):
+                pieces.append(([], True))
+            start = cut
+        pending += len(feats)
+        if pending >= BATCH_HOPS:
+            out += ls._run_pieces(_joined(pieces, ls))
+            pieces, pending = [], 0
+    out += ls._run_pieces(_joined(pieces, ls))
+    out.append(ls.flush_block())
+    return out
+
+
+def _joined(pieces, ls: LipSync) -> list[tuple[np.ndarray, bool]]:
+    empty = np.zeros((0, ls.features_cfg.dim), np.float32)
+    return [(np.concatenate(p) if p else empty, fresh) for p, fresh in pieces]
 
 
 def _track(ls: LipSync, block: FrameBlock, name: str) -> Track:
@@ -397,15 +514,17 @@ def track_file(path: str | Path, fps: int = 24, mouth_set: str = "canonical", mo
     """Track of an audio file, decoded and processed block by block."""
     rate, blocks = iter_file_blocks(path)
     ls = LipSync(rate, fps, mouth_set, model, timeline)
-    out, peak = [], 0.0
-    for b in blocks:
-        if len(b):
-            peak = max(peak, float(np.max(np.abs(b))))
-        out.append(ls.push_block(b))
-    if ls.duration_ms == 0:
-        raise AudioError(f"{path}: contains no audio samples")
-    if check_silent and peak < SILENT_PEAK:
-        raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak, 1e-12)):.0f} dBFS); "
-                         "there is no voice to follow")
-    out.append(ls.flush_block())
-    return _track(ls, FrameBlock.concat(out), str(path))
+    peak = [0.0]
+
+    def watched():
+        for b in blocks:
+            if len(b):
+                peak[0] = max(peak[0], float(np.max(np.abs(b))))
+            yield b
+        if ls.duration_ms == 0:
+            raise AudioError(f"{path}: contains no audio samples")
+        if check_silent and peak[0] < SILENT_PEAK:
+            raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak[0], 1e-12)):.0f} dBFS); "
+                             "there is no voice to follow")
+
+    return _track(ls, FrameBlock.concat(_offline_blocks(ls, watched())), str(path))

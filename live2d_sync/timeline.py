@@ -24,10 +24,12 @@ REST_CLASS = 0
 @dataclass(frozen=True)
 class TimelineConfig:
     rest_on_silence: bool = True
-    # Frame energy below this (log of the summed squared samples of a 25 ms window) is below any
-    # voice: -60 dBFS RMS is quieter than breath noise on a close mic and louder than digital
-    # silence, so only true silence and very quiet rooms fall under it.
-    silence_log_energy: float = float(np.log(400 * (10 ** (-60 / 20)) ** 2))
+    # Frame energy below this (log of the summed squared samples of a 25 ms window, after
+    # pre-emphasis) is below any voice: -65 dBFS RMS is quieter than breath noise on a close mic
+    # and louder than digital silence, so only true silence and very quiet rooms fall under it.
+    # At -60 the gate also caught the quiet closures of stops in clean recordings (README:
+    # post-processing).
+    silence_log_energy: float = float(np.log(400 * (10 ** (-65 / 20)) ** 2))
     # Scales the closed mouth's probability before the per-hop decision, trading closure
     # recall against false closures. None: the factor stored with the model (measured for it).
     closed_gain: float | None = None

@@ -381,6 +381,21 @@ def state_from_onnx(path: str | Path, cfg: TrainConfig) -> dict:
     return {k: torch.tensor(np.ascontiguousarray(v), dtype=torch.float32) for k, v in state.items()}
 
 
+def _weights_by_role(m, names: bool = False) -> dict:
+    """A one-model graph's weights by what they are, not by the exporter's numbered names
+    (which change from one export to the next). ``names``: initializer name -> role instead."""
+    from onnx import numpy_helper
+
+    lstm = next(n for n in m.graph.node if n.op_type == "LSTM")
+    matmul = next(n for n in m.graph.node if n.op_type == "MatMul")
+    roles = {lstm.input[1]: "lstm.W", lstm.input[2]: "lstm.R", lstm.input[3]: "lstm.B",
+             matmul.input[1]: "out.W", "m.out.bias": "m.out.bias", "m.mean": "m.mean", "m.std": "m.std"}
+    if names:
+        return roles
+    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    return {role: init[name] for name, role in roles.items()}
+
+
 def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = None,
                  weights: list[float] | None = None, closed_gain: float | None = None) -> None:
     """Average the weights of models fine-tuned from one model (a "model soup").
@@ -405,15 +420,19 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
     for p, a in zip(paths[1:], archs[1:]):
         if a != archs[0]:
             raise ValueError(f"{p} has other settings than {paths[0]}; only fine-tunes of one model average")
-    tensors = [{i.name: numpy_helper.to_array(i) for i in m.graph.initializer} for m in models]
+    tensors = [_weights_by_role(m) for m in models]
     for p, t in zip(paths[1:], tensors[1:]):
         if t.keys() != tensors[0].keys() or any(not np.array_equal(t[k], tensors[0][k]) for k in ("m.mean", "m.std")):
             raise ValueError(f"{p} was not fine-tuned from the same model as {paths[0]} "
                              f"(its normalisation statistics differ)")
     base = models[0]
+    names = _weights_by_role(base, names=True)
     for init in base.graph.initializer:
-        mean = sum(w * t[init.name].astype(np.float64) for w, t in zip(share, tensors))
-        init.CopyFrom(numpy_helper.from_array(mean.astype(tensors[0][init.name].dtype), init.name))
+        role = names.get(init.name)
+        if role is None:
+            continue
+        mean = sum(w * t[role].astype(np.float64) for w, t in zip(share, tensors))
+        init.CopyFrom(numpy_helper.from_array(mean.astype(tensors[0][role].dtype), init.name))
     meta = {p.key: p for p in base.metadata_props}
     records = []
     for p, m in zip(paths, models):

@@ -140,3 +140,50 @@ def test_closure_factor_comes_with_the_model_unless_the_timeline_sets_one(speech
                          timeline=TimelineConfig(closed_gain=VisemeModel().info.closed_gain))
     assert closed(more) > closed(base)
     assert np.array_equal(same.viseme, base.viseme)
+
+
+def _with_pauses(speech):
+    gap = np.zeros(16000, np.float32)
+    return np.concatenate([speech[:30000], gap, speech[10000:40000], gap[:7000], speech[:20000], gap])
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.lists(st.integers(1, 24000), min_size=1, max_size=6))
+def test_streaming_equals_offline_across_long_pauses(speech_16k, sizes):
+    """With pauses long enough to reset the model, any chunking still gives the file's exact frames."""
+    audio = _with_pauses(speech_16k)
+    track = track_samples(audio, 16000, 24, "rhubarb")
+    frames = stream(audio, sizes, fps=24, mouth_set="rhubarb")
+    assert [f.to_dict() for f in frames] == [f.to_dict() for f in track.frames]
+
+
+def test_push_many_equals_single_streams_across_pauses(speech_16k):
+    """Batched streams reset at their own pauses and give each its own frames."""
+    from live2d_sync.lipsync import push_many
+
+    a, b = _with_pauses(speech_16k), np.concatenate([speech_16k[:5000], _with_pauses(speech_16k)])
+    many = [LipSync(), LipSync()]
+    got = [[], []]
+    for i in range(0, max(len(a), len(b)), 3200):
+        outs = push_many([(many[0], a[i:i + 3200]), (many[1], b[i:i + 3200])])
+        for k in range(2):
+            got[k] += outs[k]
+    for k, audio in enumerate((a, b)):
+        got[k] += many[k].flush()
+        assert [f.to_dict() for f in got[k]] == [f.to_dict() for f in track_samples(audio).frames]
+
+
+def test_a_long_pause_makes_the_model_forget_what_came_before(speech_16k):
+    """After a long pause the mouth depends only on what follows: two different openings of the
+    same length give the same shapes and probabilities once the pause has reset the model."""
+    from live2d_sync.lipsync import STATE_RESET_QUIET_MS
+
+    gap = np.zeros(16000, np.float32)
+    tail = speech_16k[:24000]
+    one = np.concatenate([speech_16k[:16000], gap, tail])
+    two = np.concatenate([speech_16k[-16000:][::-1].copy(), gap, tail])
+    t1, t2 = track_samples(one, 16000, 24), track_samples(two, 16000, 24)
+    first = int(np.ceil((1000 + STATE_RESET_QUIET_MS + 50) * 24 / 1000))   # frames past the reset
+    assert np.array_equal(t1.viseme[first:], t2.viseme[first:])
+    assert np.array_equal(t1.probabilities[first:], t2.probabilities[first:])
+    assert not np.array_equal(t1.probabilities[:first], t2.probabilities[:first])
