@@ -166,6 +166,22 @@ def cmd_average(args) -> int:
     return 0
 
 
+def cmd_members(args) -> int:
+    try:
+        from .train import split_ensemble
+    except ImportError as e:
+        return _fail(f"splitting models needs the 'train' extra: pip install -e '.[train]' ({e})")
+    from .model import shipped_model_path
+
+    try:
+        written = split_ensemble(args.model or shipped_model_path(), args.output)
+    except (ValueError, OSError) as e:
+        return _fail(str(e))
+    for p in written:
+        print(p)
+    return 0
+
+
 def cmd_model(args) -> int:
     import json
 
@@ -269,6 +285,11 @@ def build_parser() -> argparse.ArgumentParser:
         a.add_argument("--closed-gain", type=float, default=None,
                        help="closure factor stored with the model (the timeline's default for it)")
         a.set_defaults(func=cmd_average, combine=cmd)
+
+    a = sub.add_parser("members", help="write each member of an ensemble as a model of its own")
+    a.add_argument("model", nargs="?", default=None, help="an ensemble (default: the shipped model)")
+    a.add_argument("-o", "--output", required=True, help="folder for the member models")
+    a.set_defaults(func=cmd_members)
 
     m = sub.add_parser("model", help="show the model's settings, lookahead and training record")
     m.add_argument("--model")

@@ -341,55 +341,83 @@ def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = N
     _write_onnx(_Ensemble(members, weights), first.features.dim, sum(sizes), out, meta)
 
 
-def onnx_architecture(path: str | Path) -> dict:
-    """The settings of a live2d-sync ONNX model that fine-tuning must keep (size, delay, features)."""
+def onnx_architecture(path: str | Path, member: int | None = None) -> dict:
+    """The settings of a live2d-sync ONNX model that fine-tuning must keep (size, delay, features).
+
+    ``member``: of that member of an ensemble (ensembles are fine-tuned member by member).
+    """
     import onnx
 
     m = onnx.load(str(path), load_external_data=False)
     meta = {p.key[len(META_PREFIX):]: p.value for p in m.metadata_props if p.key.startswith(META_PREFIX)}
     if "hidden_size" not in meta:
         raise ValueError(f"{path} is not a live2d-sync model (no {META_PREFIX}hidden_size metadata)")
-    if len(json.loads(meta.get("members", "[]"))) > 1:
-        raise ValueError(f"{path} is an ensemble; fine-tune or average its members instead")
-    return dict(hidden_size=int(meta["hidden_size"]), num_layers=int(meta["num_layers"]),
+    members = json.loads(meta.get("members", "[]"))
+    if member is None and len(members) > 1:
+        raise ValueError(f"{path} is an ensemble; split it into its members (live2d-sync members) "
+                         f"and fine-tune or average those")
+    if member is not None and not 0 <= member < max(1, len(members)):
+        raise ValueError(f"{path} has no member {member}")
+    hidden = members[member] if member is not None and members else int(meta["hidden_size"])
+    return dict(hidden_size=hidden, num_layers=int(meta["num_layers"]),
                 delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
 
 
-def state_from_onnx(path: str | Path, cfg: TrainConfig) -> dict:
-    """Torch weights of a live2d-sync ONNX model, to fine-tune it (the shipped one included)."""
+def state_from_onnx(path: str | Path, cfg: TrainConfig, member: int | None = None) -> dict:
+    """Torch weights of a live2d-sync ONNX model (or of one member of an ensemble), to
+    fine-tune it; the shipped model's members included."""
     import onnx
-    from onnx import numpy_helper
 
-    arch = onnx_architecture(path)
+    arch = onnx_architecture(path, member)
     for k, v in arch.items():
         if getattr(cfg, k) != v:
             raise ValueError(f"{path} has {k}={v!r} but training asks for {getattr(cfg, k)!r}")
     if cfg.num_layers != 1:
         raise ValueError("fine-tuning from ONNX supports one-layer models")
-    m = onnx.load(str(path))
-    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
-    lstm = next(n for n in m.graph.node if n.op_type == "LSTM")
-    matmul = next(n for n in m.graph.node if n.op_type == "MatMul")
-    w, r, b = (init[n] for n in lstm.input[1:4])
+    w = _weights_by_role(onnx.load(str(path)), member=member)
     # ONNX orders the LSTM gates input, output, forget, cell; torch input, forget, cell, output.
-    order = lambda a: np.concatenate([np.split(a, 4)[i] for i in (0, 2, 3, 1)])
+    order = lambda a: np.concatenate([np.split(a, 4)[i] for i in (0, 2, 3, 1)])  # noqa: E731
     hsz = cfg.hidden_size
-    state = {"mean": init["m.mean"], "std": init["m.std"],
-             "lstm.weight_ih_l0": order(w[0]), "lstm.weight_hh_l0": order(r[0]),
-             "lstm.bias_ih_l0": order(b[0, :4 * hsz]), "lstm.bias_hh_l0": order(b[0, 4 * hsz:]),
-             "out.weight": init[matmul.input[1]].T, "out.bias": init["m.out.bias"]}
+    state = {"mean": w["m.mean"], "std": w["m.std"],
+             "lstm.weight_ih_l0": order(w["lstm.W"][0]), "lstm.weight_hh_l0": order(w["lstm.R"][0]),
+             "lstm.bias_ih_l0": order(w["lstm.B"][0, :4 * hsz]), "lstm.bias_hh_l0": order(w["lstm.B"][0, 4 * hsz:]),
+             "out.weight": w["out.W"].T, "out.bias": w["m.out.bias"]}
     return {k: torch.tensor(np.ascontiguousarray(v), dtype=torch.float32) for k, v in state.items()}
 
 
-def _weights_by_role(m, names: bool = False) -> dict:
-    """A one-model graph's weights by what they are, not by the exporter's numbered names
-    (which change from one export to the next). ``names``: initializer name -> role instead."""
+def split_ensemble(path: str | Path, out_dir: str | Path) -> list[Path]:
+    """Write each member of an ensemble as a model of its own (to fine-tune, then ensemble again)."""
+    from .model import VisemeModel
+
+    info = VisemeModel(path).info
+    out_dir = Path(out_dir)
+    written = []
+    records = info.training.get("ensemble", [])
+    for k in range(len(info.members)):
+        cfg = replace(TrainConfig(), **onnx_architecture(path, k))
+        model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
+        model.load_state_dict(state_from_onnx(path, cfg, k), strict=False)
+        rec = records[k] if k < len(records) else {}
+        out = out_dir / f"{Path(path).stem}.member{k}.onnx"
+        export_onnx(model, cfg, out, rec.get("name") or out.stem, rec.get("training", {}), info.closed_gain)
+        written.append(out)
+    return written
+
+
+def _weights_by_role(m, names: bool = False, member: int | None = None) -> dict:
+    """A model's weights by what they are, not by the exporter's numbered names (which change
+    from one export to the next); ``member``: that member's of an ensemble. ``names``:
+    initializer name -> role instead."""
     from onnx import numpy_helper
 
-    lstm = next(n for n in m.graph.node if n.op_type == "LSTM")
-    matmul = next(n for n in m.graph.node if n.op_type == "MatMul")
+    k = member or 0
+    lstm = [n for n in m.graph.node if n.op_type == "LSTM"][k]
+    matmul = [n for n in m.graph.node if n.op_type == "MatMul"][k]
+    prefix = f"members.{k}." if member is not None and any(
+        i.name.startswith("members.") for i in m.graph.initializer) else "m."
     roles = {lstm.input[1]: "lstm.W", lstm.input[2]: "lstm.R", lstm.input[3]: "lstm.B",
-             matmul.input[1]: "out.W", "m.out.bias": "m.out.bias", "m.mean": "m.mean", "m.std": "m.std"}
+             matmul.input[1]: "out.W", prefix + "out.bias": "m.out.bias", prefix + "mean": "m.mean",
+             prefix + "std": "m.std"}
     if names:
         return roles
     init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}

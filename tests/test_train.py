@@ -113,25 +113,34 @@ def test_label_jitter_moves_boundaries_within_bounds():
     assert moved >= 15
 
 
-def test_fine_tuning_starts_from_an_onnx_model_exactly():
-    """Weights read back from the shipped ONNX model give its probabilities in torch."""
+def test_fine_tuning_starts_from_the_shipped_models_members_exactly(tmp_path):
+    """The shipped ensemble splits into member models whose torch weights give its probabilities."""
     from dataclasses import replace
 
     from live2d_sync.model import shipped_model_path
-    from live2d_sync.train import onnx_architecture, state_from_onnx
+    from live2d_sync.train import onnx_architecture, split_ensemble, state_from_onnx
 
     path = shipped_model_path()
-    cfg = replace(TrainConfig(), **onnx_architecture(path))
-    model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
-    model.load_state_dict(state_from_onnx(path, cfg))
-    x = np.random.default_rng(3).standard_normal((1, 40, cfg.features.dim)).astype(np.float32)
-    onnx_model = VisemeModel(path)
-    want, _ = onnx_model.run(x, onnx_model.initial_state())
-    h = torch.zeros(1, 1, cfg.hidden_size)
-    logits, _, _ = model(torch.from_numpy(x), h, h.clone())
-    np.testing.assert_allclose(torch.softmax(logits, -1).detach().numpy(), want, atol=1e-5)
+    shipped = VisemeModel(path)
+    assert len(shipped.info.members) >= 2
+    with pytest.raises(ValueError, match="ensemble"):
+        onnx_architecture(path)
+    members = split_ensemble(path, tmp_path)
+    assert len(members) == len(shipped.info.members)
+    x = np.random.default_rng(3).standard_normal((1, 40, shipped.info.features.dim)).astype(np.float32)
+    want, _ = shipped.run(x, shipped.initial_state())
+    total = 0
+    for m in members:
+        cfg = replace(TrainConfig(), **onnx_architecture(m))
+        model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
+        model.load_state_dict(state_from_onnx(m, cfg))
+        h = torch.zeros(1, 1, cfg.hidden_size)
+        logits, _, _ = model(torch.from_numpy(x), h, h.clone())
+        total = total + torch.softmax(logits, -1).detach().numpy()
+        assert VisemeModel(m).info.features == shipped.info.features
+    np.testing.assert_allclose(total / len(members), want, atol=1e-5)
     with pytest.raises(ValueError, match="hidden_size"):
-        state_from_onnx(path, replace(cfg, hidden_size=cfg.hidden_size + 1))
+        state_from_onnx(members[0], replace(cfg, hidden_size=cfg.hidden_size + 1))
 
 
 def test_phone_labels_follow_the_phones():
