@@ -191,10 +191,19 @@ def cmd_model(args) -> int:
     m = VisemeModel(args.model)
     ls = LipSync(model=m)
     info = m.info
+    def brief(o):
+        # Per-epoch histories (of the model and of an ensemble's members) are long and for plots.
+        if isinstance(o, dict):
+            return {k: brief(v) for k, v in o.items() if k != "history"}
+        if isinstance(o, list):
+            return [brief(v) for v in o]
+        return o
+
     print(json.dumps({"path": str(m.path), "name": info.name, "hidden_size": info.hidden_size,
-                      "delay_hops": info.delay_hops, "lookahead_ms": ls.lookahead_ms,
+                      "members": list(info.members), "delay_hops": info.delay_hops,
+                      "lookahead_ms": ls.lookahead_ms, "closed_gain": info.closed_gain,
                       "features": json.loads(info.features.to_json()), "classes": info.classes,
-                      "training": {k: v for k, v in info.training.items() if k != "history"}}, indent=1))
+                      "training": brief(info.training)}, indent=1))
     return 0
 
 

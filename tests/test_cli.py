@@ -52,9 +52,13 @@ def test_eval_prints_table(real_dir, tmp_path):
 
 
 def test_model_info():
+    """`model` shows the shipped model's lookahead, members, closure factor and their records."""
     r = run("model")
     assert r.returncode == 0
-    assert json.loads(r.stdout)["lookahead_ms"] <= 80
+    info = json.loads(r.stdout)
+    assert info["lookahead_ms"] <= 80
+    assert sum(info["members"]) == info["hidden_size"] and info["closed_gain"] > 0
+    assert "history" not in r.stdout and len(info["training"]["ensemble"]) == len(info["members"])
 
 
 def test_timeline_passes_are_switchable(tmp_path, speech_wav):
