@@ -148,17 +148,26 @@ def cmd_corpus_label(args) -> int:
     return 0
 
 
-def cmd_average(args) -> int:
+def _train_module(what: str):
+    """The training module, or None after telling the user which extra ``what`` needs."""
     try:
-        from .train import average_onnx, ensemble_onnx
+        from . import train
     except ImportError as e:
-        return _fail(f"combining models needs the 'train' extra: pip install -e '.[train]' ({e})")
+        _fail(f"{what} needs the 'train' extra: pip install -e '.[train]' ({e})")
+        return None
+    return train
+
+
+def cmd_average(args) -> int:
+    train = _train_module("combining models")
+    if train is None:
+        return 2
     try:
         if args.combine == "average":
-            average_onnx(args.models, args.output, args.name, args.weights, args.closed_gain)
+            train.average_onnx(args.models, args.output, args.name, args.weights, args.closed_gain)
         else:
-            ensemble_onnx(args.models, args.output, args.name,
-                          1.0 if args.closed_gain is None else args.closed_gain, args.weights)
+            train.ensemble_onnx(args.models, args.output, args.name,
+                                1.0 if args.closed_gain is None else args.closed_gain, args.weights)
     except (ValueError, OSError) as e:
         return _fail(str(e))
     what = "weights averaged" if args.combine == "average" else "an ensemble"
@@ -167,14 +176,13 @@ def cmd_average(args) -> int:
 
 
 def cmd_members(args) -> int:
-    try:
-        from .train import split_ensemble
-    except ImportError as e:
-        return _fail(f"splitting models needs the 'train' extra: pip install -e '.[train]' ({e})")
+    train = _train_module("splitting models")
+    if train is None:
+        return 2
     from .model import shipped_model_path
 
     try:
-        written = split_ensemble(args.model or shipped_model_path(), args.output)
+        written = train.split_ensemble(args.model or shipped_model_path(), args.output)
     except (ValueError, OSError) as e:
         return _fail(str(e))
     for p in written:
