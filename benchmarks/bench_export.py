@@ -90,11 +90,17 @@ def main():
         t = time.process_time(); x = load_audio(wav); t_dec = time.process_time() - t
         t = time.process_time(); f = compute_features(x, m.info.features); t_feat = time.process_time() - t
         t = time.process_time(); m.run(f[None], m.initial_state()); t_lstm = time.process_time() - t
+        # As export runs it: the pieces between long pauses side by side.
+        from live2d_sync.lipsync import LipSync, _run_rows
+        rows = [(piece, m.initial_state()) for piece, _ in LipSync(model=m)._pieces(f)]
+        t = time.process_time(); _run_rows(m, rows); t_rows = time.process_time() - t
         t = time.process_time(); tr = track_file(wav); t_all = time.process_time() - t
         t = time.process_time(); write_track(tr, Path(tmp) / "o.json", "json"); t_w = time.process_time() - t
-        print("\n| stage (in-process CPU s) | decode | features | LSTM | whole track_file | write json |")
-        print("|---|---|---|---|---|---|")
-        print(f"| {seconds / 60:.0f} min | {t_dec:.3f} | {t_feat:.3f} | {t_lstm:.3f} | {t_all:.3f} | {t_w:.3f} |")
+        print("\n| stage (in-process CPU s) | decode | features | LSTM, one sequence | LSTM, "
+              f"{len(rows)} pieces side by side | whole track_file | write json |")
+        print("|---|---|---|---|---|---|---|")
+        print(f"| {seconds / 60:.0f} min | {t_dec:.3f} | {t_feat:.3f} | {t_lstm:.3f} | {t_rows:.3f} | {t_all:.3f} "
+              f"| {t_w:.3f} |")
 
 
 if __name__ == "__main__":

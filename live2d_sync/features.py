@@ -142,6 +142,8 @@ class FeatureStream:
         if cfg.cmn_ms:
             alpha = 1.0 - np.exp(-cfg.hop_ms / cfg.cmn_ms)
             self._cmn_b, self._cmn_a = np.array([alpha]), np.array([1.0, alpha - 1.0])
+            # The gate's level in the log-energy column's units (log of a window's summed squares).
+            self._cmn_gate = np.log(cfg.win * (10.0 ** (cfg.cmn_gate_dbfs / 20.0)) ** 2)
         self.reset()
 
     def reset(self) -> None:
@@ -224,9 +226,7 @@ class FeatureStream:
         if cfg.cmn_ms:
             from scipy.signal import lfilter  # only for mean normalisation: scipy is slow to import
 
-            # The gate's level in the log-energy column's units (log of a window's summed squares).
-            gate = np.log(cfg.win * (10.0 ** (cfg.cmn_gate_dbfs / 20.0)) ** 2)
-            loud = static[:, N_STATIC - 1] >= gate
+            loud = static[:, N_STATIC - 1] >= self._cmn_gate
             mean = np.repeat(self._cmn_mean, len(static), axis=0)
             if loud.any():
                 m, self._cmn_zi = lfilter(self._cmn_b, self._cmn_a, static[loud, :cfg.n_mfcc], axis=0,

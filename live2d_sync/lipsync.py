@@ -25,15 +25,15 @@ INTENSITY_RANGE_DB = 40.0
 # The recent peak decays this fast, so a loud laugh does not shrink the mouth for minutes.
 PEAK_DECAY_DB_PER_S = 3.0
 _DB_PER_LOG = 10.0 / np.log(10.0)   # log-energy (natural log of power) -> dB
-# After this long below the silence level the LSTM starts afresh, as a new stream does: a
-# sentence this far back no longer shapes the mouth (the model trains on stream starts in
-# silence, so a fresh state there is familiar), and cutting a file at its pauses lets the
-# offline path run the pieces side by side through the LSTM, at half the CPU per step.
+# After this long below the silence level the LSTM starts afresh, as a new stream does (the
+# model trains on stream starts in silence, so a fresh state there is one it knows), and
+# cutting a file at its pauses lets the offline path run the pieces side by side through the
+# LSTM: half its CPU time on the export benchmark.
 STATE_RESET_QUIET_MS = 300
 # The offline path batches the pieces of this many hops of audio at a time (5 minutes: 3
 # MB of features), so memory stays flat on files of hours.
 BATCH_HOPS = 30000
-# Pieces run side by side, up to this many at once (ONNX Runtime's LSTM gains nothing past 4).
+# Pieces run side by side, up to this many at once, so a call's buffers stay small.
 BATCH_ROWS = 16
 # Steps per model call in the fast path: longer calls cost no less per step, and ONNX Runtime
 # keeps memory for the largest call it has seen (16 rows x 512 steps of outputs: a few MB).
@@ -180,57 +180,25 @@ class LipSync:
         self._quiet_run = int(run_before[n])
         return [int(i) for i in np.flatnonzero(run_before[:n] == self._reset_hops)]
 
+    def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool]]:
+        """Feature frames cut at the reset points: [(frames, starts after a reset)]."""
+        bounds = [0] + self._reset_points(feats) + [len(feats)]
+        return [(feats[a:b], k > 0) for k, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+
     def _run_model(self, feats: np.ndarray) -> np.ndarray:
         """The model over feature frames, resetting the state at long pauses; (n, classes)."""
-        outs, start = [], 0
-        cuts = self._reset_points(feats)
-        for cut in cuts + [len(feats)]:
-            if cut > start:
-                probs, self._state = self.model.run(feats[None, start:cut], self._state)
-                outs.append(probs[0])
-            if cut < len(feats):
-                self._state = self.model.initial_state(1)
-            start = cut
-        return np.concatenate(outs) if outs else np.zeros((0, len(self.model.info.classes)), np.float32)
+        return np.concatenate(self._piece_probs(self._pieces(feats)))
 
-    def _run_pieces(self, pieces: list[tuple[np.ndarray, bool]]) -> list[FrameBlock]:
-        """Offline fast path: consecutive pieces of the stream's features, each flagged when it
-        starts after a reset, run through the model side by side.
-
-        Up to ``BATCH_ROWS`` pieces run at once, each with its own state; a call runs as many
-        steps as the nearest end of a piece, so no row is ever padded and every piece ends
-        exactly, and a finished piece's row is taken by the next. The first piece continues
-        the stream's state and the last leaves its state for what follows. A row's values do
-        not depend on its batch or on how its steps are split into calls.
-        """
-        n_classes = len(self.model.info.classes)
-        outs: list[list[np.ndarray]] = [[] for _ in pieces]
-        todo = [i for i, (f, _) in enumerate(pieces) if len(f)]
-        last = len(pieces) - 1
-        active: list[list] = []          # [piece, offset, h, c]
-        while todo or active:
-            while todo and len(active) < BATCH_ROWS:
-                i = todo.pop(0)
-                h, c = self._state if i == 0 and not pieces[i][1] else self.model.initial_state(1)
-                active.append([i, 0, h, c])
-            steps = min([CALL_STEPS] + [len(pieces[a[0]][0]) - a[1] for a in active])
-            x = np.stack([pieces[a[0]][0][a[1]:a[1] + steps] for a in active])
-            probs, (h, c) = self.model.run(x, (np.concatenate([a[2] for a in active], axis=1),
-                                               np.concatenate([a[3] for a in active], axis=1)))
-            still = []
-            for r, a in enumerate(active):
-                outs[a[0]].append(probs[r])
-                a[1] += steps
-                a[2], a[3] = h[:, r:r + 1].copy(), c[:, r:r + 1].copy()
-                if a[1] < len(pieces[a[0]][0]):
-                    still.append(a)
-                elif a[0] == last:
-                    self._state = (a[2], a[3])
-            active = still
-        if pieces[last][1] and not len(pieces[last][0]):
-            self._state = self.model.initial_state(1)   # a reset with nothing after it yet
-        probs = [np.concatenate(o) if o else np.zeros((0, n_classes), np.float32) for o in outs]
-        return [self.frames_from(f, p) for (f, _), p in zip(pieces, probs)]
+    def _piece_probs(self, pieces: list[tuple[np.ndarray, bool]]) -> list[np.ndarray]:
+        """Model output of consecutive pieces of the stream, each flagged when it starts after
+        a reset. The first piece continues the stream's state, the others start afresh, so
+        they are independent and run side by side; the last leaves its state for what follows."""
+        rows = [(f, self._state if k == 0 and not fresh else self.model.initial_state(1))
+                for k, (f, fresh) in enumerate(pieces)]
+        out = _run_rows(self.model, rows)
+        if out:
+            self._state = out[-1][1]
+        return [p for p, _ in out]
 
     def _model_step(self, feats: np.ndarray, probs: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -417,11 +385,45 @@ class Track:
         return out
 
 
-def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
-    """Push audio to many streams sharing one model, batching their LSTM steps into one call
-    per time step; each stream gets exactly the frames its own ``push`` would give.
+def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
+              max_rows: int = BATCH_ROWS) -> list[tuple[np.ndarray, tuple]]:
+    """Independent feature sequences, each with its own starting state, through the model
+    side by side -> each one's (probabilities, final state).
 
-    ONNX Runtime's LSTM computes each batch row independently, so batching changes no value.
+    Up to ``max_rows`` rows run at once; a call runs as many steps as the nearest end of a
+    row, so no row is ever padded and every row's final state is exact, and a finished row's
+    place is taken by the next. ONNX Runtime's LSTM gives a row the same values whatever its
+    batch and however its steps are split into calls, so this changes no value.
+    """
+    n_classes = len(model.info.classes)
+    outs: list[list[np.ndarray]] = [[] for _ in rows]
+    final = [state for _, state in rows]
+    todo = [i for i, (f, _) in enumerate(rows) if len(f)]
+    active: list[list] = []          # [row, offset, h, c]
+    while todo or active:
+        while todo and len(active) < max_rows:
+            i = todo.pop(0)
+            active.append([i, 0, *rows[i][1]])
+        steps = min([CALL_STEPS] + [len(rows[a[0]][0]) - a[1] for a in active])
+        x = np.stack([rows[a[0]][0][a[1]:a[1] + steps] for a in active])
+        probs, (h, c) = model.run(x, (np.concatenate([a[2] for a in active], axis=1),
+                                      np.concatenate([a[3] for a in active], axis=1)))
+        still = []
+        for r, a in enumerate(active):
+            outs[a[0]].append(probs[r])
+            a[1] += steps
+            a[2], a[3] = h[:, r:r + 1].copy(), c[:, r:r + 1].copy()
+            if a[1] < len(rows[a[0]][0]):
+                still.append(a)
+            else:
+                final[a[0]] = (a[2], a[3])
+        active = still
+    return [(np.concatenate(o) if o else np.zeros((0, n_classes), np.float32), st) for o, st in zip(outs, final)]
+
+
+def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
+    """Push audio to many streams sharing one model, batching their features and LSTM steps;
+    each stream gets exactly the frames its own ``push`` would give (see :func:`_run_rows`).
     """
     windows = [ls.windows_for(x) for ls, x in streams]
     # One feature computation for every stream's new windows (rows are independent).
@@ -442,26 +444,22 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
     for i, (ls, _) in enumerate(streams):
         by_model.setdefault(id(ls.model), []).append(i)
     for idx in by_model.values():
-        model = streams[idx[0]][0].model
-        probs = {i: [] for i in idx}
-        resets = {i: set(streams[i][0]._reset_points(feats[i])) for i in idx}
-        longest = max(len(feats[i]) for i in idx)
-        for t in range(longest):
-            rows = [i for i in idx if len(feats[i]) > t]
-            for i in rows:
-                if t in resets[i]:
-                    streams[i][0]._state = model.initial_state(1)
-            x = np.stack([feats[i][t] for i in rows])[:, None, :]
-            h = np.concatenate([streams[i][0]._state[0] for i in rows], axis=1)
-            c = np.concatenate([streams[i][0]._state[1] for i in rows], axis=1)
-            p, (h, c) = model.run(x, (h, c))
-            for r, i in enumerate(rows):
-                streams[i][0]._state = (h[:, r:r + 1].copy(), c[:, r:r + 1].copy())
-                probs[i].append(p[r])
+        # Every stream's pieces (cut at its pauses) are rows of one batched run.
+        pieces = {i: streams[i][0]._pieces(feats[i]) for i in idx}
+        rows, owner = [], []
         for i in idx:
             ls = streams[i][0]
-            pr = np.concatenate(probs[i]) if probs[i] else None
-            out[i] = ls.frames_from(feats[i], pr)
+            for k, (f, fresh) in enumerate(pieces[i]):
+                rows.append((f, ls._state if k == 0 and not fresh else ls.model.initial_state(1)))
+                owner.append(i)
+        # All at once: a round is a few hops per stream, and one call serves every stream.
+        results = _run_rows(streams[idx[0]][0].model, rows, max_rows=max(1, len(rows)))
+        probs: dict[int, list[np.ndarray]] = {i: [] for i in idx}
+        for i, (p, state) in zip(owner, results):
+            probs[i].append(p)
+            streams[i][0]._state = state      # the stream's last piece leaves its state
+        for i in idx:
+            out[i] = streams[i][0].frames_from(feats[i], np.concatenate(probs[i]))
     return [ls.frames(b) for (ls, _), b in zip(streams, out)]
 
 
@@ -473,35 +471,31 @@ def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, 
 
 
 def _offline_blocks(ls: LipSync, blocks) -> list[FrameBlock]:
-    """Feed audio blocks through ``ls`` as a stream would, but batch the LSTM over the pieces
-    between long pauses; gives exactly the stream's frames (the tests hold it to that)."""
+    """Feed audio blocks through ``ls`` as a stream would, but run the LSTM over up to
+    ``BATCH_HOPS`` of features at a time, the pieces between long pauses side by side; gives
+    exactly the stream's frames (the tests hold it to that)."""
     out: list[FrameBlock] = []
-    pieces: list[tuple[list[np.ndarray], bool]] = []
+    parts: list[tuple[list[np.ndarray], bool]] = []   # pieces, each still in block-sized parts
     pending = 0
     for b in blocks:
         feats = ls.features_for(b)
-        start = 0
-        cuts = ls._reset_points(feats)
-        for cut in cuts + [len(feats)]:
-            if cut > start:
-                if not pieces:
-                    pieces.append(([], False))
-                pieces[-1][0].append(feats[start:cut])
-            if cut < len(feats):
-                pieces.append(([], True))
-            start = cut
+        for k, (f, fresh) in enumerate(ls._pieces(feats)):
+            if k == 0 and parts:
+                parts[-1][0].append(f)                 # the piece goes on from the last block
+            else:
+                parts.append(([f], fresh))
         pending += len(feats)
         if pending >= BATCH_HOPS:
-            out += ls._run_pieces(_joined(pieces, ls))
-            pieces, pending = [], 0
-    out += ls._run_pieces(_joined(pieces, ls))
+            out += _run_parts(ls, parts)
+            parts, pending = [], 0
+    out += _run_parts(ls, parts)
     out.append(ls.flush_block())
     return out
 
 
-def _joined(pieces, ls: LipSync) -> list[tuple[np.ndarray, bool]]:
-    empty = np.zeros((0, ls.features_cfg.dim), np.float32)
-    return [(np.concatenate(p) if p else empty, fresh) for p, fresh in pieces]
+def _run_parts(ls: LipSync, parts) -> list[FrameBlock]:
+    pieces = [(np.concatenate(fs), fresh) for fs, fresh in parts]
+    return [ls.frames_from(f, p) for (f, _), p in zip(pieces, ls._piece_probs(pieces))]
 
 
 def _track(ls: LipSync, block: FrameBlock, name: str) -> Track:

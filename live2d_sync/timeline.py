@@ -27,8 +27,7 @@ class TimelineConfig:
     # Frame energy below this (log of the summed squared samples of a 25 ms window, after
     # pre-emphasis) is below any voice: -65 dBFS RMS is quieter than breath noise on a close mic
     # and louder than digital silence, so only true silence and very quiet rooms fall under it.
-    # At -60 the gate also caught the quiet closures of stops in clean recordings (README:
-    # post-processing).
+    # At -60 it scored lower on real speech on every measure (README: post-processing).
     silence_log_energy: float = float(np.log(400 * (10 ** (-65 / 20)) ** 2))
     # Scales the closed mouth's probability before the per-hop decision, trading closure
     # recall against false closures. None: the factor stored with the model (measured for it).

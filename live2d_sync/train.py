@@ -135,7 +135,9 @@ class _Examples:
             audio = aug.gain_db(audio, rng.uniform(-20, 3))
         feats = compute_features(audio, fc)
         labels = _labels(segs, len(feats), fc, factor, cfg.label_jitter_ms, rng)
-        phone = _phone_labels(segs, len(feats), fc, factor)
+        # Phone targets only feed the auxiliary head; without it they are all "ignore".
+        phone = (_phone_labels(segs, len(feats), fc, factor) if cfg.aux_phone_weight > 0
+                 else np.full(len(feats), -1))
         if len(feats) > cfg.seq_hops:
             # Some sequences keep the stream's true start (the window's zero padding, a fresh
             # state in silence), which a live stream always begins with.
@@ -235,6 +237,38 @@ def evaluate_hops(model, data, delay: int) -> dict:
     return dict(joint=ok / n, canonical=okc / n, rhubarb=okr / n, closed_recall=closed_hit / max(1, closed))
 
 
+def _load_onnx(model):
+    """A path or an already loaded ModelProto -> ModelProto (so callers load a file once)."""
+    import onnx
+
+    return model if isinstance(model, onnx.ModelProto) else onnx.load(str(model))
+
+
+def _meta_of(model) -> dict[str, str]:
+    """A model's live2d-sync metadata, keys without the prefix."""
+    return {p.key[len(META_PREFIX):]: p.value for p in _load_onnx(model).metadata_props
+            if p.key.startswith(META_PREFIX)}
+
+
+def _set_meta(m, meta: dict[str, str]) -> None:
+    """Set (add or overwrite) live2d-sync metadata entries of a ModelProto."""
+    have = {p.key: p for p in m.metadata_props}
+    for k, v in meta.items():
+        prop = have.get(META_PREFIX + k)
+        if prop is None:
+            prop = m.metadata_props.add()
+            prop.key = META_PREFIX + k
+        prop.value = v
+
+
+def _model_meta(name: str, cfg: TrainConfig, training: dict, closed_gain: float, **extra: str) -> dict[str, str]:
+    """The metadata inference reads (model.py), for one model or an ensemble (``extra``)."""
+    return {"name": name, "features": cfg.features.to_json(), "classes": json.dumps(list(JOINT_NAMES)),
+            "delay_hops": str(cfg.delay_hops), "hidden_size": str(cfg.hidden_size),
+            "num_layers": str(cfg.num_layers), "training": json.dumps(training),
+            "closed_gain": repr(float(closed_gain)), **extra}
+
+
 def _write_onnx(module, dim: int, state_size: int, path: str | Path, meta: dict) -> None:
     """Export ``module(features, h0, c0) -> (probabilities, h, c)`` with metadata."""
     import onnx
@@ -252,9 +286,7 @@ def _write_onnx(module, dim: int, state_size: int, path: str | Path, meta: dict)
                                     "c0": {1: "batch"}, "probabilities": {0: "batch", 1: "time"},
                                     "h": {1: "batch"}, "c": {1: "batch"}})
     m = onnx.load(str(tmp))
-    for k, v in meta.items():
-        p = m.metadata_props.add()
-        p.key, p.value = META_PREFIX + k, v
+    _set_meta(m, meta)
     onnx.save(m, str(path))
     tmp.unlink()
 
@@ -292,10 +324,7 @@ class _Ensemble(torch.nn.Module):
 def export_onnx(model, cfg: TrainConfig, path: str | Path, name: str, training: dict,
                 closed_gain: float = 1.0) -> None:
     """Write the ONNX model: softmax probabilities out, LSTM state as explicit inputs/outputs."""
-    meta = {"name": name, "features": cfg.features.to_json(), "classes": json.dumps(list(JOINT_NAMES)),
-            "delay_hops": str(cfg.delay_hops), "hidden_size": str(cfg.hidden_size),
-            "num_layers": str(cfg.num_layers), "train_config": json.dumps(asdict(cfg), default=str),
-            "training": json.dumps(training), "closed_gain": repr(float(closed_gain))}
+    meta = _model_meta(name, cfg, training, closed_gain, train_config=json.dumps(asdict(cfg), default=str))
     _write_onnx(_Softmaxed(model), cfg.features.dim, cfg.hidden_size, path, meta)
     model.train()
 
@@ -311,7 +340,8 @@ def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = N
     """
     if len(paths) < 2:
         raise ValueError("an ensemble needs at least two models")
-    archs = [onnx_architecture(p) for p in paths]
+    protos = [_load_onnx(p) for p in paths]
+    archs = [onnx_architecture(m) for m in protos]
     for p, a in zip(paths[1:], archs[1:]):
         for k in ("features", "delay_hops", "num_layers"):
             if a[k] != archs[0][k]:
@@ -321,35 +351,28 @@ def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = N
         raise ValueError("give one positive weight per model")
     weights = [w / sum(weights) for w in weights]
     members, records = [], []
-    for p, a in zip(paths, archs):
+    for p, m, a in zip(paths, protos, archs):
         cfg = replace(TrainConfig(), **a)
-        m = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
-        m.load_state_dict(state_from_onnx(p, cfg), strict=False)
-        members.append(m)
-        from .model import VisemeModel
-        info = VisemeModel(p).info
-        records.append({"model": Path(p).name, "name": info.name, "hidden_size": info.hidden_size,
-                        "training": info.training})
+        member = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
+        member.load_state_dict(state_from_onnx(m, cfg), strict=False)
+        members.append(member)
+        md = _meta_of(m)
+        records.append({"model": Path(p).name, "name": md.get("name"), "hidden_size": a["hidden_size"],
+                        "training": json.loads(md.get("training", "{}"))})
     sizes = [a["hidden_size"] for a in archs]
-    first = replace(TrainConfig(), **archs[0])
-    meta = {"name": name or Path(out).stem, "features": first.features.to_json(),
-            "classes": json.dumps(list(JOINT_NAMES)), "delay_hops": str(first.delay_hops),
-            "hidden_size": str(sum(sizes)), "num_layers": "1", "members": json.dumps(sizes),
-            "training": json.dumps({"ensemble": records, "weights": weights,
-                                    "created": time.strftime("%Y-%m-%d")}),
-            "closed_gain": repr(float(closed_gain))}
-    _write_onnx(_Ensemble(members, weights), first.features.dim, sum(sizes), out, meta)
+    whole = replace(TrainConfig(), **{**archs[0], "hidden_size": sum(sizes)})
+    training = {"ensemble": records, "weights": weights, "created": time.strftime("%Y-%m-%d")}
+    meta = _model_meta(name or Path(out).stem, whole, training, closed_gain, members=json.dumps(sizes))
+    _write_onnx(_Ensemble(members, weights), whole.features.dim, sum(sizes), out, meta)
 
 
-def onnx_architecture(path: str | Path, member: int | None = None) -> dict:
-    """The settings of a live2d-sync ONNX model that fine-tuning must keep (size, delay, features).
+def onnx_architecture(path, member: int | None = None) -> dict:
+    """The settings of a live2d-sync ONNX model (a path or a loaded ModelProto) that
+    fine-tuning must keep (size, delay, features).
 
     ``member``: of that member of an ensemble (ensembles are fine-tuned member by member).
     """
-    import onnx
-
-    m = onnx.load(str(path), load_external_data=False)
-    meta = {p.key[len(META_PREFIX):]: p.value for p in m.metadata_props if p.key.startswith(META_PREFIX)}
+    meta = _meta_of(path)
     if "hidden_size" not in meta:
         raise ValueError(f"{path} is not a live2d-sync model (no {META_PREFIX}hidden_size metadata)")
     members = json.loads(meta.get("members", "[]"))
@@ -363,18 +386,17 @@ def onnx_architecture(path: str | Path, member: int | None = None) -> dict:
                 delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
 
 
-def state_from_onnx(path: str | Path, cfg: TrainConfig, member: int | None = None) -> dict:
-    """Torch weights of a live2d-sync ONNX model (or of one member of an ensemble), to
-    fine-tune it; the shipped model's members included."""
-    import onnx
-
-    arch = onnx_architecture(path, member)
+def state_from_onnx(path, cfg: TrainConfig, member: int | None = None) -> dict:
+    """Torch weights of a live2d-sync ONNX model (a path or a loaded ModelProto; or of one
+    member of an ensemble), to fine-tune it; the shipped model's members included."""
+    m = _load_onnx(path)
+    arch = onnx_architecture(m, member)
     for k, v in arch.items():
         if getattr(cfg, k) != v:
             raise ValueError(f"{path} has {k}={v!r} but training asks for {getattr(cfg, k)!r}")
     if cfg.num_layers != 1:
         raise ValueError("fine-tuning from ONNX supports one-layer models")
-    w = _weights_by_role(onnx.load(str(path)), member=member)
+    w = _weights_by_role(m, member=member)
     # ONNX orders the LSTM gates input, output, forget, cell; torch input, forget, cell, output.
     order = lambda a: np.concatenate([np.split(a, 4)[i] for i in (0, 2, 3, 1)])  # noqa: E731
     hsz = cfg.hidden_size
@@ -387,19 +409,19 @@ def state_from_onnx(path: str | Path, cfg: TrainConfig, member: int | None = Non
 
 def split_ensemble(path: str | Path, out_dir: str | Path) -> list[Path]:
     """Write each member of an ensemble as a model of its own (to fine-tune, then ensemble again)."""
-    from .model import VisemeModel
-
-    info = VisemeModel(path).info
+    m = _load_onnx(path)
+    meta = _meta_of(m)
     out_dir = Path(out_dir)
     written = []
-    records = info.training.get("ensemble", [])
-    for k in range(len(info.members)):
-        cfg = replace(TrainConfig(), **onnx_architecture(path, k))
+    records = json.loads(meta.get("training", "{}")).get("ensemble", [])
+    closed_gain = float(meta.get("closed_gain", "1.0"))
+    for k in range(max(1, len(json.loads(meta.get("members", "[]"))))):
+        cfg = replace(TrainConfig(), **onnx_architecture(m, k))
         model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
-        model.load_state_dict(state_from_onnx(path, cfg, k), strict=False)
+        model.load_state_dict(state_from_onnx(m, cfg, k), strict=False)
         rec = records[k] if k < len(records) else {}
         out = out_dir / f"{Path(path).stem}.member{k}.onnx"
-        export_onnx(model, cfg, out, rec.get("name") or out.stem, rec.get("training", {}), info.closed_gain)
+        export_onnx(model, cfg, out, rec.get("name") or out.stem, rec.get("training", {}), closed_gain)
         written.append(out)
     return written
 
@@ -444,7 +466,7 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
         raise ValueError("give one positive weight per model")
     share /= share.sum()
     models = [onnx.load(str(p)) for p in paths]
-    archs = [onnx_architecture(p) for p in paths]
+    archs = [onnx_architecture(m) for m in models]
     for p, a in zip(paths[1:], archs[1:]):
         if a != archs[0]:
             raise ValueError(f"{p} has other settings than {paths[0]}; only fine-tunes of one model average")
@@ -461,22 +483,18 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
             continue
         mean = sum(w * t[role].astype(np.float64) for w, t in zip(share, tensors))
         init.CopyFrom(numpy_helper.from_array(mean.astype(tensors[0][role].dtype), init.name))
-    meta = {p.key: p for p in base.metadata_props}
     records = []
     for p, m in zip(paths, models):
-        md = {q.key: q.value for q in m.metadata_props}
-        rec = json.loads(md.get(META_PREFIX + "training", "{}"))
-        records.append({"model": Path(p).name, "name": md.get(META_PREFIX + "name"),
+        md = _meta_of(m)
+        rec = json.loads(md.get("training", "{}"))
+        records.append({"model": Path(p).name, "name": md.get("name"),
                         **{k: rec.get(k) for k in ("corpus", "steps", "wall_s", "init", "final") if k in rec}})
-    meta[META_PREFIX + "name"].value = name or Path(out).stem
-    meta[META_PREFIX + "training"].value = json.dumps({"averaged": records, "weights": share.tolist(),
-                                                        "created": time.strftime("%Y-%m-%d")})
+    meta = {"name": name or Path(out).stem,
+            "training": json.dumps({"averaged": records, "weights": share.tolist(),
+                                    "created": time.strftime("%Y-%m-%d")})}
     if closed_gain is not None:
-        if META_PREFIX + "closed_gain" not in meta:
-            q = base.metadata_props.add()
-            q.key = META_PREFIX + "closed_gain"
-            meta[q.key] = q
-        meta[META_PREFIX + "closed_gain"].value = repr(float(closed_gain))
+        meta["closed_gain"] = repr(float(closed_gain))
+    _set_meta(base, meta)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(base, str(out))
@@ -538,8 +556,7 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         # strict=False: an ONNX model has no auxiliary head; a new one starts from scratch.
         missing = model.load_state_dict(state_from_onnx(init, cfg), strict=False).missing_keys
         assert all(k.startswith("aux.") for k in missing), missing
-        from .model import VisemeModel
-        previous = VisemeModel(init).info.training or None
+        previous = json.loads(_meta_of(init).get("training", "{}")) or None
     elif init:
         ck = torch.load(str(init), map_location="cpu")
         model.load_state_dict(ck["state"], strict=cfg.aux_phone_weight == 0)
