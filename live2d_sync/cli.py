@@ -118,7 +118,7 @@ def cmd_train(args) -> int:
                       steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
-                      aux_phone_weight=args.aux_phone_weight,
+                      aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init)
     return 0
@@ -267,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of a training-only loss on the phone itself (0 = off)")
     t.add_argument("--label-jitter-ms", type=float, default=0.0,
                    help="move each label boundary by up to this much at random (training only)")
+    t.add_argument("--vtlp-prob", type=float, default=0.0,
+                   help="share of sequences with vocal tract length perturbation (formants scaled 0.88-1.12)")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")
     t.add_argument("--init", help="start from this checkpoint or .onnx model (fine-tuning; 'shipped' for the shipped model)")
     t.set_defaults(func=cmd_train)

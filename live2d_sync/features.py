@@ -83,8 +83,26 @@ class FeatureConfig:
         return cls(**d)
 
 
-def mel_filterbank(cfg: FeatureConfig) -> np.ndarray:
-    """(n_mels, n_fft // 2 + 1) triangular filters, HTK mel scale, float64."""
+def vtlp_hz(f_hz: np.ndarray, alpha: float, nyquist_hz: float) -> np.ndarray:
+    """Vocal tract length perturbation's frequency warp (Jaitly & Hinton 2013), Hz -> Hz.
+
+    Below a knee frequencies scale by ``alpha``; above it a second line takes the rest of the
+    band to Nyquist, so the band neither overflows nor leaves a gap. 4.8 kHz (scaled down when
+    ``alpha`` > 1) keeps the knee above the third formant of every voice.
+    """
+    f = np.asarray(f_hz, dtype=np.float64)
+    knee = 4800.0 * min(alpha, 1.0) / alpha
+    return np.where(f <= knee, alpha * f,
+                    nyquist_hz - (nyquist_hz - alpha * knee) / (nyquist_hz - knee) * (nyquist_hz - f))
+
+
+def mel_filterbank(cfg: FeatureConfig, vtlp_alpha: float = 1.0) -> np.ndarray:
+    """(n_mels, n_fft // 2 + 1) triangular filters, HTK mel scale, float64.
+
+    ``vtlp_alpha`` != 1 (training only) reads each bin at its warped frequency, which is what
+    the filters would see of a voice whose formants sit ``alpha`` times higher: another vocal
+    tract length at the same pitch and tempo.
+    """
     def hz_to_mel(f):
         return 2595.0 * np.log10(1.0 + np.asarray(f, dtype=np.float64) / 700.0)
 
@@ -93,6 +111,8 @@ def mel_filterbank(cfg: FeatureConfig) -> np.ndarray:
 
     edges = mel_to_hz(np.linspace(hz_to_mel(cfg.fmin_hz), hz_to_mel(cfg.fmax_hz), cfg.n_mels + 2))
     bins = np.fft.rfftfreq(cfg.n_fft, 1.0 / cfg.sample_rate)
+    if vtlp_alpha != 1.0:
+        bins = vtlp_hz(bins, vtlp_alpha, cfg.sample_rate / 2)
     fb = np.zeros((cfg.n_mels, len(bins)))
     for m in range(cfg.n_mels):
         lo, mid, hi = edges[m], edges[m + 1], edges[m + 2]
@@ -134,10 +154,10 @@ class FeatureStream:
     the stream, zero-padding the last window and repeating the last frame for the deltas.
     """
 
-    def __init__(self, cfg: FeatureConfig = FeatureConfig()):
+    def __init__(self, cfg: FeatureConfig = FeatureConfig(), vtlp_alpha: float = 1.0):
         self.cfg = cfg
         self._window = np.hamming(cfg.win).astype(np.float64)
-        self._mel = mel_filterbank(cfg).T.copy()
+        self._mel = mel_filterbank(cfg, vtlp_alpha).T.copy()
         self._dct = dct_matrix(cfg.n_mfcc, cfg.n_mels)
         if cfg.cmn_ms:
             alpha = 1.0 - np.exp(-cfg.hop_ms / cfg.cmn_ms)
@@ -283,9 +303,13 @@ class FeatureStream:
         return out
 
 
-def compute_features(audio: np.ndarray, cfg: FeatureConfig = FeatureConfig()) -> np.ndarray:
-    """(n,) float32 samples at ``cfg.sample_rate`` -> (ceil(n / hop), 28) float32 features."""
-    fs = FeatureStream(cfg)
+def compute_features(audio: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
+                     vtlp_alpha: float = 1.0) -> np.ndarray:
+    """(n,) float32 samples at ``cfg.sample_rate`` -> (ceil(n / hop), 28) float32 features.
+
+    ``vtlp_alpha``: training augmentation only (see :func:`mel_filterbank`); inference is 1.
+    """
+    fs = FeatureStream(cfg, vtlp_alpha)
     a = fs.push(audio)
     b = fs.flush()
     return np.concatenate([a, b]) if len(a) else b

@@ -49,6 +49,11 @@ class TrainConfig:
     class_weight_power: float = 0.5
     augment_prob: float = 0.85
     speed_range: tuple[float, float] = (0.88, 1.14)
+    # Vocal tract length perturbation: share of sequences whose features see formants scaled
+    # by a factor from the range. Speed perturbation moves formants, pitch and tempo together;
+    # real speakers vary them apart, and a dozen synthetic voices span few vocal tracts.
+    vtlp_prob: float = 0.0
+    vtlp_range: tuple[float, float] = (0.88, 1.12)
     stream_start_prob: float = 0.25
     label_jitter_ms: float = 0.0
     # Weight of an auxiliary loss on the phone itself (a training-only head, not exported):
@@ -133,7 +138,8 @@ class _Examples:
             audio = aug.augment(audio, rng)
         else:
             audio = aug.gain_db(audio, rng.uniform(-20, 3))
-        feats = compute_features(audio, fc)
+        alpha = float(rng.uniform(*cfg.vtlp_range)) if rng.random() < cfg.vtlp_prob else 1.0
+        feats = compute_features(audio, fc, alpha)
         labels = _labels(segs, len(feats), fc, factor, cfg.label_jitter_ms, rng)
         # Phone targets only feed the auxiliary head; without it they are all "ignore".
         phone = (_phone_labels(segs, len(feats), fc, factor) if cfg.aux_phone_weight > 0

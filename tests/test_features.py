@@ -1,7 +1,10 @@
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from live2d_sync.features import FeatureConfig, FeatureStream, compute_features, hop_centres_ms
+import pytest
+
+from live2d_sync.features import (FeatureConfig, FeatureStream, compute_features, hop_centres_ms,
+                                  mel_filterbank, vtlp_hz)
 
 
 def _stream(audio, sizes, cfg=FeatureConfig()):
@@ -69,3 +72,20 @@ def test_reset_starts_a_new_stream(speech_16k):
 def test_hop_centres():
     assert list(hop_centres_ms(3)) == [5.0, 15.0, 25.0]
     assert FeatureConfig().lookahead_ms == 12.5 + 20
+
+
+def test_vocal_tract_warp_keeps_the_band_and_raises_formants():
+    """The training-only VTLP warp maps the band onto itself and moves a voice's energy up for
+    alpha > 1, down for alpha < 1, leaving inference (alpha 1) untouched."""
+    nyq = 8000.0
+    f = np.linspace(0, nyq, 200)
+    for alpha in (0.88, 1.12):
+        w = vtlp_hz(f, alpha, nyq)
+        assert w[0] == 0 and w[-1] == pytest.approx(nyq) and np.all(np.diff(w) > 0)
+    tone = (0.3 * np.sin(2 * np.pi * 1000 * np.arange(16000) / 16000)).astype(np.float32)
+    cfg = FeatureConfig()
+    power = np.abs(np.fft.rfft(tone[:cfg.n_fft] * np.hanning(cfg.n_fft))) ** 2
+    band = {a: int(np.argmax(mel_filterbank(cfg, a) @ power)) for a in (0.88, 1.0, 1.12)}
+    assert band[0.88] < band[1.0] < band[1.12]
+    assert np.array_equal(compute_features(tone, cfg, vtlp_alpha=1.0), compute_features(tone, cfg))
+    assert not np.allclose(compute_features(tone, cfg, vtlp_alpha=1.1), compute_features(tone, cfg))

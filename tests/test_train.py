@@ -238,3 +238,17 @@ def test_weight_average_of_fine_tunes(two_tiny_models, tiny_corpus, tmp_path):
     train([tiny_corpus], other, cfg, log=lambda *_: None)
     with pytest.raises(ValueError, match="normalisation"):
         average_onnx([a, other], tmp_path / "bad.onnx")
+
+
+def test_vocal_tract_perturbation_changes_features_not_labels(tiny_corpus):
+    """With VTLP on, a training sequence hears another vocal tract: same labels, other features."""
+    from live2d_sync.train import _Examples
+
+    corpora = [(tiny_corpus, r["id"]) for r in read_manifest(tiny_corpus)]
+    made = {}
+    for p in (0.0, 1.0):
+        cfg = TrainConfig(seq_hops=200, stream_start_prob=1.0, augment_prob=0.0, vtlp_prob=p)
+        made[p] = _Examples(corpora, cfg).make(np.random.default_rng(5))
+    assert np.array_equal(made[0.0][1], made[1.0][1])
+    assert made[0.0][0].shape == made[1.0][0].shape
+    assert not np.allclose(made[0.0][0][:, :13], made[1.0][0][:, :13])
