@@ -278,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = csub.add_parser("build", help="render sentences with every synthesizer voice that reports timings")
     b.add_argument("-o", "--output", required=True)
     b.add_argument("--text", default=os.path.normpath(default_text), help="sentences (id<TAB>text or lines)")
-    b.add_argument("--engines", default="flite,festival,espeak")
+    b.add_argument("--engines", default="flite,festival,festival-foreign,espeak",
+                   help="festival-foreign: festival's Italian, Czech and Finnish voices reading the text")
     b.add_argument("--variants", type=int, default=2, help="rate/pitch settings per sentence and voice")
     b.add_argument("--limit", type=int, default=None, help="only the first N sentences")
     b.add_argument("--jobs", type=int, default=None)

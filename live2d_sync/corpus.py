@@ -56,7 +56,7 @@ def read_sentences(path: str | Path) -> list[Sentence]:
     return out
 
 
-def voice_plan(engines: tuple[str, ...] = ("flite", "festival", "espeak")) -> list[tuple[str, str, tuple]]:
+def voice_plan(engines: tuple[str, ...] = ("flite", "festival", "festival-foreign", "espeak")) -> list[tuple[str, str, tuple]]:
     """[(engine, voice name, variants)] for every voice that reports exact timings here."""
     have = tts.available_engines()
     plan = []
@@ -66,6 +66,8 @@ def voice_plan(engines: tuple[str, ...] = ("flite", "festival", "espeak")) -> li
         for v in tts.FESTIVAL_VOICES:
             # Festival's HTS voice ignores Duration_Stretch, so it gets one setting.
             plan.append(("festival", v, ((100, 100),) if v.endswith("hts") else FESTIVAL_DIPHONE_VARIANTS))
+    if "festival-foreign" in engines and have["festival-foreign"]:
+        plan += [("festival-foreign", v, FESTIVAL_DIPHONE_VARIANTS) for v in tts.installed_foreign_voices()]
     if "espeak" in engines and have["espeak"]:
         from . import tts_espeak
         plan += [("espeak", v, ESPEAK_VARIANTS) for v in tts_espeak.list_voices() if "+" not in v]
@@ -127,7 +129,7 @@ def write_manifest(out: Path, rows: list[dict]) -> None:
 
 
 def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voice: int = 2,
-                 engines: tuple[str, ...] = ("flite", "festival", "espeak"), limit: int | None = None,
+                 engines: tuple[str, ...] = ("flite", "festival", "festival-foreign", "espeak"), limit: int | None = None,
                  jobs: int | None = None, batch_size: int = 40, progress: bool = True,
                  seed: int = 0) -> list[dict]:
     """Render ``text_file`` with every available voice; resumable (done ids are kept).

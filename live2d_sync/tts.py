@@ -4,7 +4,9 @@ Each engine renders a sentence to a WAV file and returns the phones it spoke wit
 ``[(start_s, end_s, phone)]`` covering the file from 0 to its end. Phones come back in the
 engines' own lower-case radio/ARPAbet spelling (``pau``, ``ax``, ``ah``, ...), which
 :mod:`live2d_sync.visemes` understands. Flite and festival are driven through their command
-lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`).
+lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`). ``festival-foreign`` is
+festival's Italian, Czech and Finnish voices reading English text, their phones folded onto
+ARPAbet.
 """
 from __future__ import annotations
 
@@ -24,6 +26,66 @@ FESTIVAL_VOICES = {
     "ked": "voice_ked_diphone",          # festvox-kdlpc16k
     "slt-hts": "voice_cmu_us_slt_arctic_hts",  # festvox-us-slt-hts
 }
+
+
+# Festival's voices of other languages are recordings of other people: more vocal tracts and
+# more ways of articulating than the English voices alone. They read the English prompts with
+# their own letter-to-sound rules, so the words come out foreign but every phone is timed
+# exactly; each voice's phone set is folded onto the ARPAbet phone with the same mouth
+# (shared/docs/visemes.md), so labels follow the same tables.
+_ITALIAN = {
+    "#": "pau", "i": "iy", "e": "eh", "E": "eh", "a": "aa", "o": "ao", "O": "ao", "u": "uw",
+    "j": "y", "w": "w", "p": "p", "t": "t", "k": "k", "b": "b", "d": "d", "g": "g", "f": "f",
+    "s": "s", "S": "sh", "v": "v", "z": "z", "Z": "zh", "ts": "ch", "tS": "ch", "dz": "jh",
+    "dZ": "jh", "m": "m", "n": "n", "J": "n", "ng": "ng", "l": "l", "L": "l",
+    # [ɱ] before f/v: lower lip on the upper teeth, not closed lips.
+    "nf": "f",
+    # A trilled r is the tongue tip's work; English R's rounded lips are not part of it.
+    "r": "d",
+}
+_CZECH = {
+    "#": "pau", "_": "pau", "a": "aa", "e": "eh", "i": "iy", "o": "ao", "u": "uw",
+    "b": "b", "c": "ch", "c~": "ch", "ch": "k", "d": "d", "d~": "d", "dz": "jh", "dz~": "jh",
+    "f": "f", "g": "g", "h": "hh", "j": "y", "k": "k", "l": "l", "m": "m", "n": "n",
+    "n*": "ng", "n~": "n", "p": "p", "r": "d", "r~": "zh", "r~*": "sh", "s": "s", "s~": "sh",
+    "t": "t", "t~": "t", "v": "v", "z": "z", "z~": "zh",
+}
+_FINNISH = {
+    "#": "pau", "##": "pau", "a": "aa", "e": "eh", "i": "iy", "o": "ao", "u": "uw",
+    "y": "uw", "@": "ae", "7": "ao", "&": "ae",  # y, ö: rounded; ä: open front
+    "p": "p", "t": "t", "k": "k", "b": "b", "d": "d", "g": "g", "f": "f", "T": "th", "D": "dh",
+    "s": "s", "z": "z", "S": "sh", "Z": "zh", "h": "hh", "v": "v", "m": "m", "n": "n",
+    "N": "ng", "l": "l", "L": "l", "r": "d", "j": "y", "w": "w",
+}
+# name: (folder under /usr/share/festival/voices, scheme command, phone map); Debian packages
+# festvox-italp16k, -itapc16k, -czech-dita, -czech-krb (a boy), -czech-machac, -czech-ph,
+# -suopuhe-lj, -suopuhe-mv.
+FESTIVAL_FOREIGN_VOICES: dict[str, tuple[str, str, dict[str, str]]] = {
+    "it-lp": ("italian/lp_diphone", "voice_lp_diphone", _ITALIAN),
+    "it-pc": ("italian/pc_diphone", "voice_pc_diphone", _ITALIAN),
+    "cs-dita": ("czech/czech_dita", "voice_czech_dita", _CZECH),
+    "cs-krb": ("czech/czech_krb", "voice_czech_krb", _CZECH),
+    "cs-machac": ("czech/czech_machac", "voice_czech_machac", _CZECH),
+    "cs-ph": ("czech/czech_ph", "voice_czech_ph", _CZECH),
+    "fi-lj": ("finnish/suo_fi_lj_diphone", "voice_suo_fi_lj_diphone", _FINNISH),
+    "fi-mv": ("finnish/hy_fi_mv_diphone", "voice_hy_fi_mv_diphone", _FINNISH),
+}
+FESTIVAL_VOICE_DIR = Path("/usr/share/festival/voices")
+
+
+def installed_foreign_voices() -> list[str]:
+    return [n for n, (folder, _, _) in FESTIVAL_FOREIGN_VOICES.items() if (FESTIVAL_VOICE_DIR / folder).is_dir()]
+
+
+def foreign_phone(voice: str, phone: str) -> str:
+    """A foreign festival voice's phone -> the ARPAbet phone with its mouth ('a1:' -> 'aa')."""
+    table = FESTIVAL_FOREIGN_VOICES[voice][2]
+    p = phone if phone in table else phone.rstrip(":")
+    if p not in table and p[-1:] == "1":  # Italian marks stressed vowels with a 1
+        p = p[:-1]
+    if p not in table:
+        raise SynthesisError(f"festival voice {voice} spoke phone {phone!r}, which has no mouth mapping")
+    return table[p]
 
 
 class SynthesisError(RuntimeError):
@@ -88,10 +150,13 @@ def _scheme_string(s: str) -> str:
 
 def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones]:
     """Render many sentences in one festival process (its start-up dominates a single one)."""
-    if voice.name not in FESTIVAL_VOICES:
-        raise SynthesisError(f"unknown festival voice {voice.name!r} (have {sorted(FESTIVAL_VOICES)})")
+    foreign = voice.engine == "festival-foreign"
+    table = FESTIVAL_FOREIGN_VOICES if foreign else FESTIVAL_VOICES
+    if voice.name not in table:
+        raise SynthesisError(f"unknown {voice.engine} voice {voice.name!r} (have {sorted(table)})")
+    command = FESTIVAL_FOREIGN_VOICES[voice.name][1] if foreign else FESTIVAL_VOICES[voice.name]
     with tempfile.TemporaryDirectory() as tmp:
-        lines = [f"({FESTIVAL_VOICES[voice.name]})",
+        lines = [f"({command})",
                  f"(Parameter.set 'Duration_Stretch {100.0 / voice.rate_pct:.3f})"]
         segs = []
         for i, (text, wav) in enumerate(items):
@@ -114,7 +179,7 @@ def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones]:
             for line in seg.read_text().splitlines():
                 parts = line.split()
                 if len(parts) == 3 and not line.startswith("#"):
-                    ends.append((float(parts[0]), parts[2]))
+                    ends.append((float(parts[0]), foreign_phone(voice.name, parts[2]) if foreign else parts[2]))
             out.append(_ends_to_phones(ends, sf.info(str(wav)).duration))
         return out
 
@@ -128,6 +193,7 @@ def available_engines() -> dict[str, bool]:
         espeak_ok = False
     return {"flite": shutil.which("flite") is not None,
             "festival": shutil.which("festival") is not None,
+            "festival-foreign": shutil.which("festival") is not None and bool(installed_foreign_voices()),
             "espeak": espeak_ok}
 
 
@@ -135,7 +201,7 @@ def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones
     """Render ``[(text, out_wav)]`` with one voice; returns each file's phones."""
     if voice.engine == "flite":
         return [flite(text, wav, voice) for text, wav in items]
-    if voice.engine == "festival":
+    if voice.engine in ("festival", "festival-foreign"):
         return festival_batch(items, voice)
     if voice.engine == "espeak":
         from . import tts_espeak

@@ -8,6 +8,13 @@ command -v festival >/dev/null || need+=(festival)
 [ -d /usr/share/festival/voices/english/kal_diphone ] || need+=(festvox-kallpc16k)
 [ -d /usr/share/festival/voices/english/ked_diphone ] || need+=(festvox-kdlpc16k)
 [ -d /usr/share/festival/voices/us/cmu_us_slt_arctic_hts ] || need+=(festvox-us-slt-hts)
+# Festival's voices of other languages (other speakers, one a boy) for the festival-foreign engine.
+for v in italian/lp_diphone:festvox-italp16k italian/pc_diphone:festvox-itapc16k \
+         czech/czech_dita:festvox-czech-dita czech/czech_krb:festvox-czech-krb \
+         czech/czech_machac:festvox-czech-machac czech/czech_ph:festvox-czech-ph \
+         finnish/suo_fi_lj_diphone:festvox-suopuhe-lj finnish/hy_fi_mv_diphone:festvox-suopuhe-mv; do
+  [ -d "/usr/share/festival/voices/${v%%:*}" ] || need+=("${v##*:}")
+done
 command -v espeak-ng >/dev/null || need+=(espeak-ng)
 ldconfig -p | grep -q libespeak-ng.so.1 || need+=(libespeak-ng1)
 command -v chromium >/dev/null || need+=(chromium)

@@ -1,0 +1,49 @@
+"""live2d_sync.tts: festival's other-language voices, their phone sets folded onto the mouth tables."""
+from __future__ import annotations
+
+import subprocess
+
+import pytest
+import soundfile as sf
+
+from live2d_sync import tts
+from live2d_sync.visemes import JOINT, KNOWN_PHONES, SILENCE, joint_segments, split_phone
+
+
+def _phone_set(command: str) -> list[str]:
+    """Every phone a festival voice's phone set declares, asked of festival itself."""
+    script = f"({command})\n(format t \"%l\\n\" (mapcar car (car (cdr (assoc 'phones (PhoneSet.description))))))\n"
+    out = subprocess.run(["festival", "--pipe"], input=script, capture_output=True, text=True, timeout=60).stdout
+    line = [l for l in out.splitlines() if l.startswith("(")][-1]
+    return line.strip("()").split()
+
+
+def test_every_foreign_voice_is_installed_here():
+    """The set-up script installs all eight voices, so a corpus build here renders them all."""
+    assert tts.installed_foreign_voices() == list(tts.FESTIVAL_FOREIGN_VOICES)
+
+
+@pytest.mark.parametrize("name", ["it-pc", "cs-dita", "fi-lj"])
+def test_every_phone_of_the_voice_has_a_mouth(name):
+    """Each phone in the voice's phone set maps to a phone the viseme tables know."""
+    for phone in _phone_set(tts.FESTIVAL_FOREIGN_VOICES[name][1]):
+        p = tts.foreign_phone(name, phone)
+        assert p.upper() in SILENCE or split_phone(p)[0] in KNOWN_PHONES, (phone, p)
+
+
+def test_unknown_phone_is_a_clear_error():
+    with pytest.raises(tts.SynthesisError, match="it-pc.*'qq'"):
+        tts.foreign_phone("it-pc", "qq")
+
+
+def test_foreign_voice_renders_with_closures_where_the_lips_close(tmp_path):
+    """An Italian voice reading English: contiguous timed phones, lips closed for m and b."""
+    wav = tmp_path / "it.wav"
+    [phones] = tts.festival_batch([("My mom bought five blue pumpkins.", wav)],
+                                  tts.Voice("festival-foreign", "it-pc"))
+    duration = sf.info(str(wav)).duration
+    assert phones[0][0] == 0.0 and phones[-1][1] == pytest.approx(duration)
+    assert all(a[1] == b[0] for a, b in zip(phones, phones[1:]))
+    assert {"m", "b", "p"} <= {p for _, _, p in phones}
+    closed = [e - s for s, e, j in joint_segments(phones) if JOINT[j] == ("M", "A")]
+    assert len(closed) >= 4 and all(0.02 < d < 0.3 for d in closed)
