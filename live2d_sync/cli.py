@@ -125,13 +125,19 @@ def cmd_train(args) -> int:
 
 
 def cmd_corpus_build(args) -> int:
-    from .corpus import build_corpus
+    from pathlib import Path
+
+    from .corpus import DROPPED_FILE, build_corpus
 
     engines = tuple(args.engines.split(","))
     rows = build_corpus(args.text, args.output, variants_per_voice=args.variants, engines=engines,
                         limit=args.limit, jobs=args.jobs, progress=not args.quiet, seed=args.seed)
     hours = sum(float(r["duration_s"]) for r in rows) / 3600
     print(f"{args.output}: {len(rows)} utterances, {hours:.2f} h")
+    dropped = Path(args.output) / DROPPED_FILE
+    if dropped.exists() and dropped.read_text().split():
+        print(f"{len(dropped.read_text().split())} renderings dropped (the voice used stand-in diphones "
+              f"or failed): listed in {dropped}")
     return 0
 
 

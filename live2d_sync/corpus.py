@@ -22,6 +22,7 @@ from . import tts
 from .visemes import read_phones, write_phones
 
 CORPUS_SAMPLE_RATE = 16000
+DROPPED_FILE = "dropped.txt"
 MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "origin",
                     "engine", "voice", "rate_pct", "pitch_pct", "sentence")
 
@@ -78,8 +79,9 @@ def _seed(*parts: str) -> int:
     return int.from_bytes(hashlib.sha1("|".join(parts).encode()).digest()[:8], "little")
 
 
-def _render_job(out_dir: str, voice: tts.Voice, sentences: list[Sentence]) -> list[dict]:
-    """Render sentences with one voice; returns manifest rows. Runs in a worker process."""
+def _render_job(out_dir: str, voice: tts.Voice, sentences: list[Sentence]) -> tuple[list[dict], list[str]]:
+    """Render sentences with one voice; returns manifest rows and the ids the voice could not
+    say faithfully. Runs in a worker process."""
     out = Path(out_dir)
     items, ids = [], []
     tmp_dir = out / ".tmp"
@@ -89,8 +91,11 @@ def _render_job(out_dir: str, voice: tts.Voice, sentences: list[Sentence]) -> li
         ids.append(uid)
         items.append((s.text, tmp_dir / f"{uid}.raw.wav"))
     phones_list = tts.synthesize_batch(items, voice)
-    rows = []
+    rows, dropped = [], []
     for s, uid, (_, raw), phones in zip(sentences, ids, items, phones_list):
+        if phones is None:
+            dropped.append(uid)
+            continue
         audio, sr = sf.read(str(raw), dtype="float32", always_2d=True)
         audio = audio.mean(axis=1)
         if sr != CORPUS_SAMPLE_RATE:
@@ -108,7 +113,7 @@ def _render_job(out_dir: str, voice: tts.Voice, sentences: list[Sentence]) -> li
                          label_source="synth-exact", license="generated (CMU ARCTIC prompts)",
                          origin=f"{voice.engine} {voice.name}", engine=voice.engine, voice=voice.name,
                          rate_pct=str(voice.rate_pct), pitch_pct=str(voice.pitch_pct), sentence=s.id))
-    return rows
+    return rows, dropped
 
 
 def read_manifest(corpus_dir: str | Path) -> list[dict]:
@@ -143,6 +148,10 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     done = {r["id"]: r for r in read_manifest(out)} if (out / "manifest.tsv").exists() else {}
+    # Sentences a voice could not say faithfully (see tts.festival_batch), kept so a rerun
+    # does not try them again.
+    dropped_file = out / DROPPED_FILE
+    dropped = set(dropped_file.read_text().split()) if dropped_file.exists() else set()
     jobs_list = []
     for engine, name, variants in voice_plan(engines):
         per_voice: dict[tts.Voice, list[Sentence]] = {}
@@ -151,7 +160,7 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
             speaker = name + (rng.choice(ESPEAK_SPEAKERS) if engine == "espeak" else "")
             for rate, pitch in rng.sample(variants, min(variants_per_voice, len(variants))):
                 v = tts.Voice(engine, speaker, rate, pitch)
-                if f"{v.id}__{s.id}" not in done:
+                if f"{v.id}__{s.id}" not in done and f"{v.id}__{s.id}" not in dropped:
                     per_voice.setdefault(v, []).append(s)
         for v, ss in per_voice.items():
             for i in range(0, len(ss), batch_size):
@@ -164,13 +173,18 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
         with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as ex:
             futs = [ex.submit(_render_job, str(out), v, ss) for v, ss in jobs_list]
             for n, fut in enumerate(as_completed(futs)):
-                new = fut.result()
+                new, lost = fut.result()
                 rows += new
-                bar.update(len(new))
+                dropped.update(lost)
+                bar.update(len(new) + len(lost))
                 if n % 10 == 0:  # a killed build keeps what it rendered
                     write_manifest(out, rows)
+                    if dropped:
+                        dropped_file.write_text("".join(f"{d}\n" for d in sorted(dropped)))
         bar.close()
     write_manifest(out, rows)
+    if dropped:
+        dropped_file.write_text("".join(f"{d}\n" for d in sorted(dropped)))
     tmp = out / ".tmp"
     if tmp.exists() and not any(tmp.iterdir()):
         tmp.rmdir()

@@ -148,33 +148,64 @@ def _scheme_string(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
-def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones]:
-    """Render many sentences in one festival process (its start-up dominates a single one)."""
+# Diphone voices lacking a diphone say so and splice in silence ("#-#"): the audio then lacks
+# phones its timing file claims, so such a sentence would teach wrong labels and is dropped.
+_STAND_IN = "using default diphone"
+
+
+def _festival_script(command: str, voice: Voice, items: list[tuple[str, Path]], tmp: Path, first: int) -> str:
+    lines = [f"({command})", f"(Parameter.set 'Duration_Stretch {100.0 / voice.rate_pct:.3f})"]
+    for i, (text, wav) in enumerate(items[first:], start=first):
+        # A marker on stderr before each sentence ties festival's warnings to the sentence.
+        lines += [f'(format stderr "@@ {i}\\n")',
+                  f"(set! utt (Utterance Text {_scheme_string(text)}))", "(utt.synth utt)",
+                  f"(utt.save.wave utt {_scheme_string(str(wav))} 'riff)",
+                  f"(utt.save.segs utt {_scheme_string(str(tmp / f'{i}.segs'))})"]
+    return "\n".join(lines) + "\n"
+
+
+def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
+    """Render many sentences in one festival process (its start-up dominates a single one).
+
+    A sentence festival cannot say (it stops with an error) or says with a stand-in diphone
+    comes back as ``None`` and leaves no WAV; the rest of the batch goes on.
+    """
     foreign = voice.engine == "festival-foreign"
     table = FESTIVAL_FOREIGN_VOICES if foreign else FESTIVAL_VOICES
     if voice.name not in table:
         raise SynthesisError(f"unknown {voice.engine} voice {voice.name!r} (have {sorted(table)})")
     command = FESTIVAL_FOREIGN_VOICES[voice.name][1] if foreign else FESTIVAL_VOICES[voice.name]
-    with tempfile.TemporaryDirectory() as tmp:
-        lines = [f"({command})",
-                 f"(Parameter.set 'Duration_Stretch {100.0 / voice.rate_pct:.3f})"]
-        segs = []
-        for i, (text, wav) in enumerate(items):
-            seg = Path(tmp) / f"{i}.segs"
-            segs.append(seg)
-            lines += [f"(set! utt (Utterance Text {_scheme_string(text)}))", "(utt.synth utt)",
-                      f"(utt.save.wave utt {_scheme_string(str(wav))} 'riff)",
-                      f"(utt.save.segs utt {_scheme_string(str(seg))})"]
-        script = Path(tmp) / "run.scm"
-        script.write_text("\n".join(lines) + "\n")
-        try:
-            subprocess.run(["festival", "-b", str(script)], capture_output=True, timeout=3600, check=True)
-        except (OSError, subprocess.SubprocessError) as e:
-            raise SynthesisError(f"festival failed for voice {voice.name}: {e}") from e
-        out = []
-        for (_, wav), seg in zip(items, segs):
-            if not seg.exists() or not wav.exists():
-                raise SynthesisError(f"festival wrote no output for {wav.name}")
+    dropped: set[int] = set()
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        first = 0
+        while first < len(items):
+            script = tmp / "run.scm"
+            script.write_text(_festival_script(command, voice, items, tmp, first))
+            try:
+                res = subprocess.run(["festival", "-b", str(script)], capture_output=True, text=True,
+                                     errors="replace", timeout=3600)
+            except (OSError, subprocess.SubprocessError) as e:
+                raise SynthesisError(f"festival failed for voice {voice.name}: {e}") from e
+            current, last = None, first - 1
+            for line in res.stderr.splitlines():
+                if line.startswith("@@ "):
+                    current = last = int(line[3:])
+                elif _STAND_IN in line and current is not None:
+                    dropped.add(current)
+            if res.returncode == 0:
+                break
+            if last < first:
+                raise SynthesisError(f"festival failed for voice {voice.name}: {res.stderr.strip()[-300:]}")
+            dropped.add(last)  # the sentence it stopped on; go on after it
+            first = last + 1
+        out: list[Phones | None] = []
+        for i, (_, wav) in enumerate(items):
+            seg = tmp / f"{i}.segs"
+            if i in dropped or not seg.exists() or not wav.exists():
+                wav.unlink(missing_ok=True)
+                out.append(None)
+                continue
             ends = []
             for line in seg.read_text().splitlines():
                 parts = line.split()
@@ -197,8 +228,9 @@ def available_engines() -> dict[str, bool]:
             "espeak": espeak_ok}
 
 
-def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones]:
-    """Render ``[(text, out_wav)]`` with one voice; returns each file's phones."""
+def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
+    """Render ``[(text, out_wav)]`` with one voice; returns each file's phones (``None``: the
+    voice could not say that sentence faithfully, and wrote no file)."""
     if voice.engine == "flite":
         return [flite(text, wav, voice) for text, wav in items]
     if voice.engine in ("festival", "festival-foreign"):

@@ -47,3 +47,14 @@ def test_foreign_voice_renders_with_closures_where_the_lips_close(tmp_path):
     assert {"m", "b", "p"} <= {p for _, _, p in phones}
     closed = [e - s for s, e, j in joint_segments(phones) if JOINT[j] == ("M", "A")]
     assert len(closed) >= 4 and all(0.02 < d < 0.3 for d in closed)
+
+
+def test_sentences_a_voice_cannot_say_faithfully_are_dropped_not_fatal(tmp_path):
+    """Finnish lj stops on "A B C's" and splices silence into some English words: those come
+    back as None with no WAV, and the sentences around them still render."""
+    texts = ["Nothing on the roof.", "That came before my A B C's.", "My mom bought five blue pumpkins."]
+    items = [(t, tmp_path / f"{i}.wav") for i, t in enumerate(texts)]
+    out = tts.festival_batch(items, tts.Voice("festival-foreign", "fi-lj"))
+    assert out[1] is None and not items[1][1].exists()
+    assert out[0] is None  # "N-o" is a diphone this voice lacks
+    assert out[2] is not None and items[2][1].exists()
