@@ -7,6 +7,7 @@ stream's frames are equal by construction, and memory stays flat on files of hou
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -265,7 +266,11 @@ class LipSync:
     def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
         """Output frames whose hop is final (at the end: every remaining frame up to the total)."""
         if n_frames_total is None:
-            k_end = self._frames_out
+            # The first frame whose hop is not final yet: a closed-form guess, then the same
+            # floor arithmetic as _hop_of decides the edge exactly.
+            k_end = max(self._frames_out, math.ceil(self._hops_final * self.features_cfg.hop_ms * self.fps / 1000 - 0.5))
+            while k_end > self._frames_out and self._hop_of(k_end - 1) >= self._hops_final:
+                k_end -= 1
             while self._hop_of(k_end) < self._hops_final:
                 k_end += 1
         else:
