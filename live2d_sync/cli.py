@@ -89,6 +89,18 @@ def cmd_eval(args) -> int:
     d = Path(args.dir)
     if not (d / "manifest.tsv").exists():
         return _fail(f"{d} is not a corpus folder (no manifest.tsv)")
+    if args.sweep_closed_gain:
+        from .evaluate import closure_sweep, sweep_markdown
+
+        try:
+            gains = [float(g) for g in args.sweep_closed_gain.split(",")]
+        except ValueError:
+            return _fail(f"--sweep-closed-gain takes factors separated by commas, not {args.sweep_closed_gain!r}")
+        if any(g <= 0 for g in gains):
+            return _fail("--sweep-closed-gain factors must be above 0")
+        for ms in (tuple(args.mouth_set) if args.mouth_set else ("rhubarb",)):
+            print(sweep_markdown(closure_sweep(d, gains, args.model, _timeline(args), args.fps, ms)))
+        return 0
     sets = tuple(args.mouth_set) if args.mouth_set else ("rhubarb", "canonical")
     out = Path(args.out) if args.out else None
     res = evaluate_dir(d, sets, args.fps, args.model, pred_dir=(out / "tracks") if out else None,
@@ -248,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--model")
     v.add_argument("--out", help="folder for results.json, confusion PNGs and the predicted tracks")
     v.add_argument("--no-clips", action="store_true", help="only the overall rows")
+    v.add_argument("--sweep-closed-gain", metavar="F,F,...",
+                   help="score at each closure factor instead, and read where the trade-off crosses "
+                        "65 %% closed R±1 and 45 %% precision (Rhubarb set unless --mouth-set)")
     v.add_argument("-q", "--quiet", action="store_true")
     _add_timeline_options(v)
     v.set_defaults(func=cmd_eval)

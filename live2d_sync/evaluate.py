@@ -138,6 +138,59 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
     return results
 
 
+# The floors of the closure trade-off (issue 2, Rhubarb set): where a sweep reads its points.
+SWEEP_RECALL_R1 = 0.65
+SWEEP_PRECISION = 0.45
+
+
+def closure_sweep(truth_dir: str | Path, gains: list[float], model=None, timeline=None, fps: int = 24,
+                  mouth_set: str = "rhubarb") -> dict:
+    """Score the folder at each closure factor: the trade-off between closures found and false
+    closures, and where it crosses the floors.
+
+    Returns ``{"rows": [(gain, overall metrics)], "at_recall": metrics interpolated where
+    closed R±1 = 65 %, "at_precision": where closed P = 45 %}``. Each point is read between
+    the first two neighbouring factors, from the lowest up, that straddle it (precision need
+    not fall steadily), and is ``None`` when no two do.
+    """
+    from dataclasses import replace
+
+    from .timeline import TimelineConfig
+
+    base = timeline or TimelineConfig()
+    rows = []
+    for g in sorted(gains):
+        r = evaluate_dir(truth_dir, (mouth_set,), fps, model, timeline=replace(base, closed_gain=g))
+        rows.append((g, r[mouth_set]["overall"]))
+
+    def crossing(key: str, level: float) -> dict | None:
+        pts = [(m[key], g, m) for g, m in rows if not math.isnan(m[key])]
+        for (x0, g0, m0), (x1, g1, m1) in zip(pts, pts[1:]):
+            if (x0 - level) * (x1 - level) <= 0 and x0 != x1:
+                w = (level - x0) / (x1 - x0)
+                point = {k: m0[k] + w * (m1[k] - m0[k]) for k in METRICS}
+                point["gain"] = g0 + w * (g1 - g0)
+                return point
+        return None
+
+    return dict(rows=rows, at_recall=crossing("closed_R1", SWEEP_RECALL_R1),
+                at_precision=crossing("closed_P", SWEEP_PRECISION), mouth_set=mouth_set)
+
+
+def sweep_markdown(sweep: dict) -> str:
+    head = "| closure factor | strict % | ±1 % | closed R % | closed R±1 % | closed P % | trans. ratio |"
+    out = [f"### closure factor sweep, {sweep['mouth_set']} set", "", head, "|---|---|---|---|---|---|---|"]
+    for g, m in sweep["rows"]:
+        out.append(f"| {g:g} | " + " | ".join(_fmt(m[k], k != "trans_ratio") for k in METRICS) + " |")
+    for key, label in (("at_recall", f"where closed R±1 = {100 * SWEEP_RECALL_R1:g} %"),
+                       ("at_precision", f"where closed P = {100 * SWEEP_PRECISION:g} %")):
+        m = sweep[key]
+        out.append(f"| {label} (factor {m['gain']:.2f}, interpolated) | " +
+                   " | ".join(_fmt(m[k], k != "trans_ratio") for k in METRICS) + " |" if m else
+                   f"| {label}: not reached by these factors | | | | | | |")
+    return "\n".join(out) + "\n"
+
+
 def _fmt(x: float, pct: bool = True) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "–"

@@ -1,6 +1,10 @@
 import numpy as np
+import pytest
 
-from live2d_sync.evaluate import Counts, evaluate_dir, truth_frames
+from dataclasses import replace
+
+from live2d_sync.evaluate import Counts, closure_sweep, evaluate_dir, sweep_markdown, truth_frames
+from live2d_sync.timeline import TimelineConfig
 from live2d_sync.visemes import MOUTH_SETS
 
 
@@ -40,3 +44,18 @@ def test_evaluate_dir_scores_each_clip(real_dir, tmp_path):
         assert 0 <= o["strict"] <= o["tol1"] <= 1
         assert res[ms]["counts"].frames == sum(np.ceil(d * 24 - 0.5) for d in (1.9, 1.359, 1.195))
         assert len(list((tmp_path / ms).glob("*.json"))) == 3
+
+
+def test_closure_sweep_trades_closures_found_against_false_ones(real_dir):
+    """A sweep scores each closure factor as eval would, finds more closures at higher factors,
+    and reads the trade-off's crossing of a floor between the two factors that straddle it."""
+    sweep = closure_sweep(real_dir, [4.0, 0.25, 1.0])
+    gains = [g for g, _ in sweep["rows"]]
+    assert gains == [0.25, 1.0, 4.0]
+    at_one = evaluate_dir(real_dir, ("rhubarb",), timeline=replace(TimelineConfig(), closed_gain=1.0))
+    assert sweep["rows"][1][1] == at_one["rhubarb"]["overall"]
+    assert sweep["rows"][2][1]["closed_R"] > sweep["rows"][0][1]["closed_R"]
+    point = sweep["at_recall"]  # factor 0.25 finds under 65 % of these closures, 4 all of them
+    assert point["closed_R1"] == pytest.approx(0.65)
+    assert 0.25 <= point["gain"] <= 4.0
+    assert "closure factor sweep" in sweep_markdown(sweep)
