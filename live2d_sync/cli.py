@@ -288,8 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of a training-only loss on the phone itself (0 = off)")
     t.add_argument("--label-jitter-ms", type=float, default=0.0,
                    help="move each label boundary by up to this much at random (training only)")
-    t.add_argument("--vtlp-prob", type=float, default=0.0,
-                   help="share of sequences with vocal tract length perturbation (formants scaled 0.88-1.12)")
+    t.add_argument("--vtlp-prob", type=float, default=0.7,
+                   help="share of sequences with vocal tract length perturbation (formants scaled "
+                        "0.88-1.12); 0 = off")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")
     t.add_argument("--init", help="start from this checkpoint or .onnx model (fine-tuning; 'shipped' for the shipped model)")
     t.set_defaults(func=cmd_train)

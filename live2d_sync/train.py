@@ -52,7 +52,7 @@ class TrainConfig:
     # Vocal tract length perturbation: share of sequences whose features see formants scaled
     # by a factor from the range. Speed perturbation moves formants, pitch and tempo together;
     # real speakers vary them apart, and a dozen synthetic voices span few vocal tracts.
-    vtlp_prob: float = 0.0
+    vtlp_prob: float = 0.7
     vtlp_range: tuple[float, float] = (0.88, 1.12)
     stream_start_prob: float = 0.25
     label_jitter_ms: float = 0.0
