@@ -58,3 +58,24 @@ def test_sentences_a_voice_cannot_say_faithfully_are_dropped_not_fatal(tmp_path)
     assert out[1] is None and not items[1][1].exists()
     assert out[0] is None  # "N-o" is a diphone this voice lacks
     assert out[2] is not None and items[2][1].exists()
+
+
+def test_corpus_lists_dropped_renderings_and_does_not_retry_them(tmp_path, monkeypatch):
+    """A corpus build keeps what a voice said faithfully, lists the rest in dropped.txt, and a
+    rerun skips the listed ones instead of rendering them again."""
+    from live2d_sync import corpus
+
+    text = tmp_path / "s.txt"
+    text.write_text("a1\tThat came before my A B C's.\na2\tMy mom bought five blue pumpkins.\n")
+    monkeypatch.setattr(tts, "installed_foreign_voices", lambda: ["fi-lj"])
+    out = tmp_path / "c"
+    rows = corpus.build_corpus(text, out, variants_per_voice=1, engines=("festival-foreign",), jobs=1,
+                               progress=False)
+    assert [r["sentence"] for r in rows] == ["a2"]
+    dropped = (out / corpus.DROPPED_FILE).read_text().split()
+    assert len(dropped) == 1 and dropped[0].endswith("__a1")
+    assert not list(out.glob("*__a1.*"))
+    calls = []
+    monkeypatch.setattr(corpus, "_render_job", lambda *a: calls.append(a) or ([], []))
+    corpus.build_corpus(text, out, variants_per_voice=1, engines=("festival-foreign",), jobs=1, progress=False)
+    assert calls == []
