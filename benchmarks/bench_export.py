@@ -92,7 +92,8 @@ def main():
         t = time.process_time(); m.run(f[None], m.initial_state()); t_lstm = time.process_time() - t
         # As export runs it: the pieces between long pauses side by side.
         from live2d_sync.lipsync import LipSync, _run_rows
-        rows = [(piece, m.initial_state()) for piece, _ in LipSync(model=m)._pieces(f)]
+        ls = LipSync(model=m)
+        rows = ls._piece_rows(ls._pieces(f))
         t = time.process_time(); _run_rows(m, rows); t_rows = time.process_time() - t
         t = time.process_time(); tr = track_file(wav); t_all = time.process_time() - t
         t = time.process_time(); write_track(tr, Path(tmp) / "o.json", "json"); t_w = time.process_time() - t

@@ -10,7 +10,8 @@ import sys
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from .export import FORMATS  # noqa: E402  (after the thread settings: it imports numpy)
+from .corpus import ENGINES as CORPUS_ENGINES  # noqa: E402  (after the thread settings: it imports numpy)
+from .export import FORMATS  # noqa: E402
 from .lipsync import SUPPORTED_FPS as FPS_CHOICES  # noqa: E402
 from .visemes import MOUTH_SETS as _SETS  # noqa: E402
 
@@ -137,19 +138,17 @@ def cmd_train(args) -> int:
 
 
 def cmd_corpus_build(args) -> int:
-    from pathlib import Path
-
-    from .corpus import DROPPED_FILE, build_corpus
+    from .corpus import DROPPED_FILE, build_corpus, read_dropped
 
     engines = tuple(args.engines.split(","))
     rows = build_corpus(args.text, args.output, variants_per_voice=args.variants, engines=engines,
                         limit=args.limit, jobs=args.jobs, progress=not args.quiet, seed=args.seed)
     hours = sum(float(r["duration_s"]) for r in rows) / 3600
     print(f"{args.output}: {len(rows)} utterances, {hours:.2f} h")
-    dropped = Path(args.output) / DROPPED_FILE
-    if dropped.exists() and dropped.read_text().split():
-        print(f"{len(dropped.read_text().split())} renderings dropped (the voice used stand-in diphones "
-              f"or failed): listed in {dropped}")
+    dropped = read_dropped(args.output)
+    if dropped:
+        print(f"{len(dropped)} renderings dropped (the voice used stand-in diphones or failed): "
+              f"listed in {os.path.join(args.output, DROPPED_FILE)}")
     return 0
 
 
@@ -300,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = csub.add_parser("build", help="render sentences with every synthesizer voice that reports timings")
     b.add_argument("-o", "--output", required=True)
     b.add_argument("--text", default=os.path.normpath(default_text), help="sentences (id<TAB>text or lines)")
-    b.add_argument("--engines", default="flite,festival,festival-foreign,espeak",
+    b.add_argument("--engines", default=",".join(CORPUS_ENGINES),
                    help="festival-foreign: festival's Italian, Czech and Finnish voices reading the text")
     b.add_argument("--variants", type=int, default=2, help="rate/pitch settings per sentence and voice")
     b.add_argument("--limit", type=int, default=None, help="only the first N sentences")

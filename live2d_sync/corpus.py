@@ -23,6 +23,8 @@ from .visemes import read_phones, write_phones
 
 CORPUS_SAMPLE_RATE = 16000
 DROPPED_FILE = "dropped.txt"
+# Every engine that reports exact phone timings, in the order a build renders them.
+ENGINES = ("flite", "festival", "festival-foreign", "espeak")
 MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "origin",
                     "engine", "voice", "rate_pct", "pitch_pct", "sentence")
 
@@ -57,7 +59,7 @@ def read_sentences(path: str | Path) -> list[Sentence]:
     return out
 
 
-def voice_plan(engines: tuple[str, ...] = ("flite", "festival", "festival-foreign", "espeak")) -> list[tuple[str, str, tuple]]:
+def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple]]:
     """[(engine, voice name, variants)] for every voice that reports exact timings here."""
     have = tts.available_engines()
     plan = []
@@ -133,8 +135,19 @@ def write_manifest(out: Path, rows: list[dict]) -> None:
     os.replace(tmp, out / "manifest.tsv")
 
 
+def _write_dropped(path: Path, dropped: set[str]) -> None:
+    if dropped:
+        path.write_text("".join(f"{d}\n" for d in sorted(dropped)))
+
+
+def read_dropped(corpus_dir: str | Path) -> set[str]:
+    """Ids of renderings a voice could not say faithfully (see tts.festival_batch)."""
+    path = Path(corpus_dir) / DROPPED_FILE
+    return set(path.read_text().split()) if path.exists() else set()
+
+
 def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voice: int = 2,
-                 engines: tuple[str, ...] = ("flite", "festival", "festival-foreign", "espeak"), limit: int | None = None,
+                 engines: tuple[str, ...] = ENGINES, limit: int | None = None,
                  jobs: int | None = None, batch_size: int = 40, progress: bool = True,
                  seed: int = 0) -> list[dict]:
     """Render ``text_file`` with every available voice; resumable (done ids are kept).
@@ -151,7 +164,7 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
     # Sentences a voice could not say faithfully (see tts.festival_batch), kept so a rerun
     # does not try them again.
     dropped_file = out / DROPPED_FILE
-    dropped = set(dropped_file.read_text().split()) if dropped_file.exists() else set()
+    dropped = read_dropped(out)
     jobs_list = []
     for engine, name, variants in voice_plan(engines):
         per_voice: dict[tts.Voice, list[Sentence]] = {}
@@ -179,12 +192,10 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
                 bar.update(len(new) + len(lost))
                 if n % 10 == 0:  # a killed build keeps what it rendered
                     write_manifest(out, rows)
-                    if dropped:
-                        dropped_file.write_text("".join(f"{d}\n" for d in sorted(dropped)))
+                    _write_dropped(dropped_file, dropped)
         bar.close()
     write_manifest(out, rows)
-    if dropped:
-        dropped_file.write_text("".join(f"{d}\n" for d in sorted(dropped)))
+    _write_dropped(dropped_file, dropped)
     tmp = out / ".tmp"
     if tmp.exists() and not any(tmp.iterdir()):
         tmp.rmdir()

@@ -152,6 +152,10 @@ def closure_sweep(truth_dir: str | Path, gains: list[float], model=None, timelin
     closed R±1 = 65 %, "at_precision": where closed P = 45 %}``. Each point is read between
     the first two neighbouring factors, from the lowest up, that straddle it (precision need
     not fall steadily), and is ``None`` when no two do.
+
+    Each factor reruns the whole pipeline, decoding and LSTM included, although only the
+    decision depends on it: about a second per factor on the 5-minute pack, which is not
+    worth a second path through the engine.
     """
     from dataclasses import replace
 

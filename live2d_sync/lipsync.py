@@ -190,13 +190,17 @@ class LipSync:
         """The model over feature frames, resetting the state at long pauses; (n, classes)."""
         return np.concatenate(self._piece_probs(self._pieces(feats)))
 
+    def _piece_rows(self, pieces: list[tuple[np.ndarray, bool]]) -> list[tuple[np.ndarray, tuple]]:
+        """Rows for :func:`_run_rows`: the first piece goes on from the stream's state unless it
+        starts after a reset; every later piece starts afresh."""
+        return [(f, self._state if k == 0 and not fresh else self.model.initial_state(1))
+                for k, (f, fresh) in enumerate(pieces)]
+
     def _piece_probs(self, pieces: list[tuple[np.ndarray, bool]]) -> list[np.ndarray]:
         """Model output of consecutive pieces of the stream, each flagged when it starts after
         a reset. The first piece continues the stream's state, the others start afresh, so
         they are independent and run side by side; the last leaves its state for what follows."""
-        rows = [(f, self._state if k == 0 and not fresh else self.model.initial_state(1))
-                for k, (f, fresh) in enumerate(pieces)]
-        out = _run_rows(self.model, rows)
+        out = _run_rows(self.model, self._piece_rows(pieces))
         if out:
             self._state = out[-1][1]
         return [p for p, _ in out]
@@ -450,13 +454,11 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
         by_model.setdefault(id(ls.model), []).append(i)
     for idx in by_model.values():
         # Every stream's pieces (cut at its pauses) are rows of one batched run.
-        pieces = {i: streams[i][0]._pieces(feats[i]) for i in idx}
         rows, owner = [], []
         for i in idx:
-            ls = streams[i][0]
-            for k, (f, fresh) in enumerate(pieces[i]):
-                rows.append((f, ls._state if k == 0 and not fresh else ls.model.initial_state(1)))
-                owner.append(i)
+            piece_rows = streams[i][0]._piece_rows(streams[i][0]._pieces(feats[i]))
+            rows += piece_rows
+            owner += [i] * len(piece_rows)
         # All at once: a round is a few hops per stream, and one call serves every stream.
         results = _run_rows(streams[idx[0]][0].model, rows, max_rows=max(1, len(rows)))
         probs: dict[int, list[np.ndarray]] = {i: [] for i in idx}

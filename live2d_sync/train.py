@@ -358,10 +358,7 @@ def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = N
     weights = [w / sum(weights) for w in weights]
     members, records = [], []
     for p, m, a in zip(paths, protos, archs):
-        cfg = replace(TrainConfig(), **a)
-        member = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
-        member.load_state_dict(state_from_onnx(m, cfg), strict=False)
-        members.append(member)
+        members.append(_torch_from_onnx(m)[1])
         md = _meta_of(m)
         records.append({"model": Path(p).name, "name": md.get("name"), "hidden_size": a["hidden_size"],
                         "training": json.loads(md.get("training", "{}"))})
@@ -413,6 +410,15 @@ def state_from_onnx(path, cfg: TrainConfig, member: int | None = None) -> dict:
     return {k: torch.tensor(np.ascontiguousarray(v), dtype=torch.float32) for k, v in state.items()}
 
 
+def _torch_from_onnx(m, member: int | None = None):
+    """(TrainConfig, torch model) of a live2d-sync ONNX model or one member of an ensemble."""
+    cfg = replace(TrainConfig(), **onnx_architecture(m, member))
+    # The normalisation statistics are placeholders until the state (which has them) loads.
+    model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
+    model.load_state_dict(state_from_onnx(m, cfg, member), strict=False)
+    return cfg, model
+
+
 def split_ensemble(path: str | Path, out_dir: str | Path) -> list[Path]:
     """Write each member of an ensemble as a model of its own (to fine-tune, then ensemble again)."""
     m = _load_onnx(path)
@@ -422,9 +428,7 @@ def split_ensemble(path: str | Path, out_dir: str | Path) -> list[Path]:
     records = json.loads(meta.get("training", "{}")).get("ensemble", [])
     closed_gain = float(meta.get("closed_gain", "1.0"))
     for k in range(max(1, len(json.loads(meta.get("members", "[]"))))):
-        cfg = replace(TrainConfig(), **onnx_architecture(m, k))
-        model = _torch_model(cfg, np.zeros(cfg.features.dim), np.ones(cfg.features.dim))
-        model.load_state_dict(state_from_onnx(m, cfg, k), strict=False)
+        cfg, model = _torch_from_onnx(m, k)
         rec = records[k] if k < len(records) else {}
         out = out_dir / f"{Path(path).stem}.member{k}.onnx"
         export_onnx(model, cfg, out, rec.get("name") or out.stem, rec.get("training", {}), closed_gain)
@@ -471,7 +475,7 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
     if len(share) != len(paths) or share.min() <= 0:
         raise ValueError("give one positive weight per model")
     share /= share.sum()
-    models = [onnx.load(str(p)) for p in paths]
+    models = [_load_onnx(p) for p in paths]
     archs = [onnx_architecture(m) for m in models]
     for p, a in zip(paths[1:], archs[1:]):
         if a != archs[0]:
@@ -521,9 +525,10 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     if init and str(init) == "shipped":
         from .model import shipped_model_path
         init = shipped_model_path()
-    if init and str(init).endswith(".onnx"):
+    init_proto = _load_onnx(init) if init and str(init).endswith(".onnx") else None
+    if init_proto is not None:
         # Fine-tuning keeps the model's architecture and features, whatever cfg said.
-        arch = onnx_architecture(init)
+        arch = onnx_architecture(init_proto)
         changed = {k: v for k, v in arch.items() if getattr(cfg, k) != v}
         if changed:
             log(f"fine-tuning {init}: using its " + ", ".join(sorted(changed)))
@@ -558,11 +563,11 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
 
     model = _torch_model(cfg, mean, std)
     previous = None
-    if init and str(init).endswith(".onnx"):
+    if init_proto is not None:
         # strict=False: an ONNX model has no auxiliary head; a new one starts from scratch.
-        missing = model.load_state_dict(state_from_onnx(init, cfg), strict=False).missing_keys
+        missing = model.load_state_dict(state_from_onnx(init_proto, cfg), strict=False).missing_keys
         assert all(k.startswith("aux.") for k in missing), missing
-        previous = json.loads(_meta_of(init).get("training", "{}")) or None
+        previous = json.loads(_meta_of(init_proto).get("training", "{}")) or None
     elif init:
         ck = torch.load(str(init), map_location="cpu")
         model.load_state_dict(ck["state"], strict=cfg.aux_phone_weight == 0)

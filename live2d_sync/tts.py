@@ -174,7 +174,9 @@ def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones |
     table = FESTIVAL_FOREIGN_VOICES if foreign else FESTIVAL_VOICES
     if voice.name not in table:
         raise SynthesisError(f"unknown {voice.engine} voice {voice.name!r} (have {sorted(table)})")
-    command = FESTIVAL_FOREIGN_VOICES[voice.name][1] if foreign else FESTIVAL_VOICES[voice.name]
+    command = table[voice.name][1] if foreign else table[voice.name]
+    # English voices already speak the phone spelling visemes.py reads.
+    fold = (lambda p: foreign_phone(voice.name, p)) if foreign else (lambda p: p)
     dropped: set[int] = set()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -210,7 +212,7 @@ def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones |
             for line in seg.read_text().splitlines():
                 parts = line.split()
                 if len(parts) == 3 and not line.startswith("#"):
-                    ends.append((float(parts[0]), foreign_phone(voice.name, parts[2]) if foreign else parts[2]))
+                    ends.append((float(parts[0]), fold(parts[2])))
             out.append(_ends_to_phones(ends, sf.info(str(wav)).duration))
         return out
 
