@@ -24,7 +24,7 @@ from .visemes import read_phones, write_phones
 CORPUS_SAMPLE_RATE = 16000
 DROPPED_FILE = "dropped.txt"
 # Every engine that reports exact phone timings, in the order a build renders them.
-ENGINES = ("flite", "festival", "festival-foreign", "espeak")
+ENGINES = ("flite", "festival", "festival-foreign", "espeak", "piper")
 MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "origin",
                     "engine", "voice", "rate_pct", "pitch_pct", "sentence")
 
@@ -33,6 +33,8 @@ MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "o
 FLITE_VARIANTS = ((100, 100), (80, 100), (125, 100), (100, 85), (100, 120), (112, 110), (90, 92))
 FESTIVAL_DIPHONE_VARIANTS = ((100, 100), (85, 100), (118, 100))
 ESPEAK_VARIANTS = ((100, 100), (80, 90), (120, 110), (110, 70), (90, 130))
+# Piper has no pitch control; its prosody noise varies per sentence instead (see tts_piper).
+PIPER_VARIANTS = ((100, 100), (85, 100), (115, 100), (125, 100), (92, 100))
 # espeak-ng has eight English accents and a dozen speaker variants of each; every sentence
 # takes one variant per accent, so all 104 combinations are heard without rendering each.
 ESPEAK_SPEAKERS = ("", "+m1", "+m3", "+m5", "+m7", "+f1", "+f2", "+f3", "+f4", "+f5")
@@ -74,6 +76,9 @@ def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple
     if "espeak" in engines and have["espeak"]:
         from . import tts_espeak
         plan += [("espeak", v, ESPEAK_VARIANTS) for v in tts_espeak.list_voices() if "+" not in v]
+    if "piper" in engines and have["piper"]:
+        from . import tts_piper
+        plan += [("piper", v, PIPER_VARIANTS) for v in tts_piper.installed_voices()]
     return plan
 
 

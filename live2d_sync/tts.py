@@ -4,12 +4,13 @@ Each engine renders a sentence to a WAV file and returns the phones it spoke wit
 ``[(start_s, end_s, phone)]`` covering the file from 0 to its end. Phones come back in the
 engines' own lower-case radio/ARPAbet spelling (``pau``, ``ax``, ``ah``, ...), which
 :mod:`live2d_sync.visemes` understands. Flite and festival are driven through their command
-lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`). ``festival-foreign`` is
-festival's Italian, Czech and Finnish voices reading English text, their phones folded onto
-ARPAbet.
+lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`); Piper's neural voices
+through its Python package (:mod:`live2d_sync.tts_piper`). ``festival-foreign`` is festival's
+Italian, Czech and Finnish voices reading English text, their phones folded onto ARPAbet.
 """
 from __future__ import annotations
 
+import hashlib
 import shutil
 import subprocess
 import tempfile
@@ -224,10 +225,13 @@ def available_engines() -> dict[str, bool]:
         espeak_ok = bool(tts_espeak.list_voices())
     except Exception:
         espeak_ok = False
+    from . import tts_piper
+
     return {"flite": shutil.which("flite") is not None,
             "festival": shutil.which("festival") is not None,
             "festival-foreign": shutil.which("festival") is not None and bool(installed_foreign_voices()),
-            "espeak": espeak_ok}
+            "espeak": espeak_ok,
+            "piper": tts_piper.available()}
 
 
 def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
@@ -242,5 +246,12 @@ def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones
         rate_wpm = round(175 * voice.rate_pct / 100)
         pitch = max(0, min(99, round(50 * voice.pitch_pct / 100)))
         return [tts_espeak.synthesize(text, wav, voice=voice.name, rate_wpm=rate_wpm, pitch=pitch)
+                for text, wav in items]
+    if voice.engine == "piper":
+        from . import tts_piper
+        # Piper samples its prosody: a seed from the voice and sentence makes a rerun (and the
+        # same sentence at another rate) read the same way.
+        return [tts_piper.synthesize(text, wav, voice.name, voice.rate_pct,
+                                     seed=int(hashlib.sha1(f"{voice.id}|{text}".encode()).hexdigest()[:8], 16))
                 for text, wav in items]
     raise SynthesisError(f"unknown engine {voice.engine!r}")

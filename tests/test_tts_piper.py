@@ -1,0 +1,116 @@
+"""live2d_sync.tts_piper: Piper's neural voices with exact ARPAbet phone timings."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from live2d_sync import corpus, tts
+from live2d_sync import tts_piper as tp
+from live2d_sync.visemes import KNOWN_PHONES, split_phone
+
+VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
+          "UW", "AX"}
+
+
+def _base(p):
+    return split_phone(p)[0]
+
+
+def test_tokens_to_phones_conventions():
+    # "^ ˈb ɑː b ␣ m ˈæ p . $": the stress mark and the space go to the phone after them,
+    # the length mark to the vowel before it, "ɑː" is one phone, punctuation and the end marks
+    # are one pause.
+    toks = [("^", 100), ("ˈ", 10), ("b", 50), ("ɑ", 60), ("ː", 40), ("b", 50), (" ", 20),
+            ("m", 70), ("ˈ", 10), ("æ", 90), ("p", 80), (".", 200), ("$", 50)]
+    phones = tp.tokens_to_phones(toks, 1000)
+    assert [p for _, _, p in phones] == ["sil", "b", "aa", "b", "m", "ae", "p", "sil"]
+    durations = [round(e - s, 6) for s, e, _ in phones]
+    assert durations == [0.1, 0.06, 0.1, 0.05, 0.09, 0.1, 0.08, 0.25]
+    assert phones[0][0] == 0.0 and phones[-1][1] == pytest.approx(0.83)
+
+
+def test_token_durations_give_each_pad_to_the_next_token():
+    id_map = {"^": [1], "$": [2], "_": [0], "b": [15], "a": [14]}
+    ids = [1, 0, 15, 0, 14, 0, 2]
+    samples = np.array([5, 3, 20, 4, 30, 6, 7])
+    out = tp.token_durations(ids, samples, ["^", "b", "a", "$"], id_map)
+    assert out == [("^", 5), ("b", 23), ("a", 34), ("$", 13)]
+    with pytest.raises(tp.PiperError, match="line up"):
+        tp.token_durations([1, 0, 14, 0, 2], np.ones(5), ["^", "b", "$"], id_map)
+
+
+def test_unknown_symbol_is_named():
+    with pytest.raises(tp.PiperError, match="U\\+0281"):
+        tp.tokens_to_phones([("^", 10), ("ʁ", 10), ("$", 10)], 1000)
+
+
+needs_piper = pytest.mark.skipif(not tp.available(), reason="piper-tts and a voice package (train extra)")
+
+
+@needs_piper
+def test_render_covers_the_file_and_every_phone_has_a_mouth(tmp_path):
+    texts = ["Author of the danger trail, Philip Steels, etc.",
+             "Yes, the thirty-three earthworms squirmed under the burned birch.",
+             "Joshua's choice: a beige pleasure boat, or the usual bus?"]
+    for i, text in enumerate(texts):
+        wav = tmp_path / f"{i}.wav"
+        phones = tp.synthesize(text, wav, "joe", seed=i)
+        info = sf.info(str(wav))
+        assert phones[0][0] == 0.0
+        assert phones[-1][1] == pytest.approx(info.frames / info.samplerate, abs=1e-6)
+        for (_, e0, _), (s1, _, _) in zip(phones, phones[1:]):
+            assert e0 == pytest.approx(s1, abs=1e-9)
+        for s, e, p in phones:
+            assert e > s
+            assert _base(p) in KNOWN_PHONES or p == "sil", p
+    assert [p for _, _, p in phones][-1] == "sil"
+
+
+@needs_piper
+def test_closed_lips_are_quieter_than_the_vowels_around_them(tmp_path):
+    phones = tp.synthesize("Mama papa baby. My mom bought a big map of the bump.", tmp_path / "m.wav", "joe")
+    audio, rate = sf.read(str(tmp_path / "m.wav"))
+
+    def db(s, e):
+        seg = audio[int(round(s * rate)):int(round(e * rate))]
+        return 10 * np.log10(np.mean(seg * seg) + 1e-12)
+
+    n = 0
+    for k in range(1, len(phones) - 1):
+        s, e, p = phones[k]
+        if _base(p) in ("M", "B", "P") and _base(phones[k - 1][2]) in VOWELS and _base(phones[k + 1][2]) in VOWELS:
+            # A nasal murmur is only a few dB below a reduced vowel; a stop's closure far more.
+            margin = 2 if _base(p) == "M" else 5
+            assert db(s, e) < db(*phones[k - 1][:2]) - margin, phones[k - 1:k + 2]
+            assert db(s, e) < db(*phones[k + 1][:2]) - margin, phones[k - 1:k + 2]
+            n += 1
+    assert n >= 5
+
+
+@needs_piper
+def test_rate_and_seed(tmp_path):
+    slow = tp.synthesize("The rate changes the length.", tmp_path / "a.wav", "joe", rate_pct=80, seed=1)
+    fast = tp.synthesize("The rate changes the length.", tmp_path / "b.wav", "joe", rate_pct=125, seed=1)
+    assert slow[-1][1] > fast[-1][1] * 1.2
+    assert [p for *_, p in slow] == [p for *_, p in fast]
+
+
+@needs_piper
+def test_corpus_build_with_piper(tmp_path):
+    text = tmp_path / "t.txt"
+    text.write_text("s1\tBob bought a map.\ns2\tThe dog ate my homework.\n")
+    rows = corpus.build_corpus(text, tmp_path / "c", engines=("piper",), variants_per_voice=2,
+                               jobs=1, progress=False)
+    assert len(rows) == 4 and {r["engine"] for r in rows} == {"piper"}
+    for r in rows:
+        info = sf.info(str(tmp_path / "c" / f"{r['id']}.wav"))
+        assert info.samplerate == corpus.CORPUS_SAMPLE_RATE
+    assert tts.available_engines()["piper"]
+
+
+def test_unknown_voice_is_named():
+    if not tp.available():
+        pytest.skip("piper-tts not installed")
+    with pytest.raises(tp.PiperError, match="unknown Piper voice 'nobody'"):
+        tp.synthesize("Hello.", "/tmp/never.wav", "nobody")
