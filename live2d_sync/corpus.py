@@ -24,7 +24,7 @@ from .visemes import read_phones, write_phones
 CORPUS_SAMPLE_RATE = 16000
 DROPPED_FILE = "dropped.txt"
 # Every engine that reports exact phone timings, in the order a build renders them.
-ENGINES = ("flite", "festival", "festival-foreign", "espeak", "piper")
+ENGINES = ("flite", "festival", "festival-foreign", "espeak", "piper", "piper-accents")
 MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "origin",
                     "engine", "voice", "rate_pct", "pitch_pct", "sentence")
 
@@ -79,6 +79,10 @@ def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple
     if "piper" in engines and have["piper"]:
         from . import tts_piper
         plan += [("piper", v, PIPER_VARIANTS) for v in tts_piper.installed_voices()]
+    if "piper-accents" in engines and have["piper-accents"]:
+        from . import tts_piper
+        plan += [("piper-accents", f"{v}+{a}", PIPER_VARIANTS)
+                 for v in tts_piper.installed_voices() for a in tts_piper.PIPER_ACCENTS]
     return plan
 
 

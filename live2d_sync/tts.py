@@ -231,7 +231,8 @@ def available_engines() -> dict[str, bool]:
             "festival": shutil.which("festival") is not None,
             "festival-foreign": shutil.which("festival") is not None and bool(installed_foreign_voices()),
             "espeak": espeak_ok,
-            "piper": tts_piper.available()}
+            "piper": tts_piper.available(),
+            "piper-accents": tts_piper.available()}
 
 
 def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
@@ -247,7 +248,7 @@ def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones
         pitch = max(0, min(99, round(50 * voice.pitch_pct / 100)))
         return [tts_espeak.synthesize(text, wav, voice=voice.name, rate_wpm=rate_wpm, pitch=pitch)
                 for text, wav in items]
-    if voice.engine == "piper":
+    if voice.engine in ("piper", "piper-accents"):
         from . import tts_piper
         # Piper samples its prosody: a seed from the voice and sentence makes a rerun (and the
         # same sentence at another rate) read the same way.

@@ -114,3 +114,17 @@ def test_unknown_voice_is_named():
         pytest.skip("piper-tts not installed")
     with pytest.raises(tp.PiperError, match="unknown Piper voice 'nobody'"):
         tp.synthesize("Hello.", "/tmp/never.wav", "nobody")
+
+
+@needs_piper
+def test_accents_change_the_phones_not_the_voice(tmp_path):
+    us = tp.synthesize("Not a lot of cars.", tmp_path / "us.wav", "joe")
+    rp = tp.synthesize("Not a lot of cars.", tmp_path / "rp.wav", "joe+en-gb-x-rp")
+    assert sf.info(str(tmp_path / "rp.wav")).samplerate == sf.info(str(tmp_path / "us.wav")).samplerate
+    us_p, rp_p = [p for *_, p in us], [p for *_, p in rp]
+    assert "r" in us_p and "r" not in rp_p        # RP drops the r of "cars"
+    assert "ao" in rp_p                           # and rounds the LOT vowel
+    for s, e, p in rp:
+        assert _base(p) in KNOWN_PHONES or p == "sil", p
+    with pytest.raises(tp.PiperError, match="unknown accent 'en-xx'"):
+        tp.synthesize("Hello.", tmp_path / "x.wav", "joe+en-xx")
