@@ -76,13 +76,13 @@ def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple
     if "espeak" in engines and have["espeak"]:
         from . import tts_espeak
         plan += [("espeak", v, ESPEAK_VARIANTS) for v in tts_espeak.list_voices() if "+" not in v]
-    if "piper" in engines and have["piper"]:
+    if have["piper"] and ("piper" in engines or "piper-accents" in engines):
         from . import tts_piper
-        plan += [("piper", v, PIPER_VARIANTS) for v in tts_piper.installed_voices()]
-    if "piper-accents" in engines and have["piper-accents"]:
-        from . import tts_piper
-        plan += [("piper-accents", f"{v}+{a}", PIPER_VARIANTS)
-                 for v in tts_piper.installed_voices() for a in tts_piper.PIPER_ACCENTS]
+        voices = tts_piper.installed_voices()
+        if "piper" in engines:
+            plan += [("piper", v, PIPER_VARIANTS) for v in voices]
+        if "piper-accents" in engines:
+            plan += [("piper-accents", f"{v}+{a}", PIPER_VARIANTS) for v in voices for a in tts_piper.PIPER_ACCENTS]
     return plan
 
 

@@ -227,12 +227,13 @@ def available_engines() -> dict[str, bool]:
         espeak_ok = False
     from . import tts_piper
 
+    piper_ok = tts_piper.available()
     return {"flite": shutil.which("flite") is not None,
             "festival": shutil.which("festival") is not None,
             "festival-foreign": shutil.which("festival") is not None and bool(installed_foreign_voices()),
             "espeak": espeak_ok,
-            "piper": tts_piper.available(),
-            "piper-accents": tts_piper.available()}
+            "piper": piper_ok,
+            "piper-accents": piper_ok}
 
 
 def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
@@ -250,8 +251,8 @@ def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones
                 for text, wav in items]
     if voice.engine in ("piper", "piper-accents"):
         from . import tts_piper
-        # Piper samples its prosody: a seed from the voice and sentence makes a rerun (and the
-        # same sentence at another rate) read the same way.
+        # The seed picks the prosody noise scales, fixed per voice setting and sentence; the
+        # network samples the noise itself unseeded, so no two renderings are identical.
         return [tts_piper.synthesize(text, wav, voice.name, voice.rate_pct,
                                      seed=int(hashlib.sha1(f"{voice.id}|{text}".encode()).hexdigest()[:8], 16))
                 for text, wav in items]

@@ -15,9 +15,9 @@ exactly those frames into audio. ``piper-tts`` (1.8) exposes that per-token samp
 phone boundaries are the ones the audio was made from, not a forced alignment after the fact.
 
 The tokens are espeak-ng's IPA, one code point each, with a padding token after every one.
-Three conventions turn them into phones (checked against the shipped model on 40 prompts: with
+Three conventions turn them into phones (checked against the v3 model on 40 prompts: with
 these the model's frames agree best with the labels at zero offset; giving each pad to the
-token before it instead makes the labels ~20 ms late):
+token before it instead puts the labels 10-20 ms late):
 
 * a pad's samples belong to the token *after* it: the pad is the transition into it;
 * stress marks (``ˈ ˌ``) and word spaces belong to the phone after them, length and other
@@ -29,8 +29,9 @@ mouth tables of ``shared/docs/visemes.md`` apply to diphthongs as a whole, as fo
 engines.
 
 Piper has a rate control (``length_scale``) and no pitch control: ``Voice.pitch_pct`` is
-ignored. Its prosody is sampled (``noise_scale``, ``noise_w``), so two renderings of one
-sentence differ slightly; the corpus varies both from a per-sentence seed.
+ignored. Its prosody is sampled inside the network, unseeded, so two renderings of one
+sentence differ slightly; how much it varies (``noise_scale``, ``noise_w``) is drawn from a
+per-sentence seed.
 
 Accents: Piper reads espeak-ng's phonemes, so the same voice can be handed another English
 accent's phonemization (``joe+en-gb-x-rp``: the speaker's voice with RP vowels and no
@@ -51,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-Phones = list[tuple[float, float, str]]
+from .tts import Phones, SynthesisError
 
 # Python packages that bundle one Piper voice each, by voice name. ``joe``: en_US-joe-medium,
 # a US English male voice, CC0 (its MODEL_CARD); the package itself is MIT.
@@ -83,7 +84,7 @@ _TO_PREVIOUS = frozenset("ːʲ\u0329\u032a")  # length, palatal, syllabic, denta
 _PAUSES = frozenset("^$.,;:?!-")     # sentence start/end and punctuation: pauses
 
 
-class PiperError(RuntimeError):
+class PiperError(SynthesisError):
     pass
 
 
@@ -215,7 +216,8 @@ def synthesize(text: str, out_wav: str | Path, voice: str = "joe", rate_pct: int
                seed: int = 0) -> Phones:
     """Render ``text`` to a mono WAV at the voice's rate; returns its phones from 0 to the end.
 
-    ``rate_pct`` > 100 is faster. ``seed`` picks the prosody noise (two seeds, two readings).
+    ``rate_pct`` > 100 is faster. ``seed`` picks how much the prosody varies (the noise scales);
+    the variation itself is sampled inside the network.
     """
     from piper.config import SynthesisConfig
 

@@ -71,7 +71,8 @@ def test_render_covers_the_file_and_every_phone_has_a_mouth(tmp_path):
 def test_closed_lips_are_quieter_than_the_vowels_around_them(tmp_path):
     # Piper samples its prosody inside the network, so each rendering differs: the bounds
     # leave room. Over 30 renderings every closure was at least 2.2 dB under both vowels and
-    # the closures were 14-17 dB under their vowels on average; labels a phone off break both.
+    # the closures were at least 14 dB (median 15) under their vowels on average; labels a
+    # phone off break both.
     phones = tp.synthesize("Mama papa baby. My mom bought a big map of the bump.", tmp_path / "m.wav", "joe")
     audio, rate = sf.read(str(tmp_path / "m.wav"))
 
@@ -117,9 +118,8 @@ def test_corpus_build_with_piper(tmp_path):
     assert tts.available_engines()["piper"]
 
 
+@needs_piper
 def test_unknown_voice_is_named():
-    if not tp.available():
-        pytest.skip("piper-tts not installed")
     with pytest.raises(tp.PiperError, match="unknown Piper voice 'nobody'"):
         tp.synthesize("Hello.", "/tmp/never.wav", "nobody")
 
