@@ -77,10 +77,19 @@ class Resampler:
         return self._stream.resample_chunk(samples, last=last)
 
 
+# libsndfile converts 16-bit PCM to float sample by sample, five times slower than numpy;
+# the value is the same either way (sample / 32768, exact in float32).
+_PCM16_TO_FLOAT = np.float32(1.0 / 32768.0)
+
+
 def to_mono(block: np.ndarray) -> np.ndarray:
     """(n,) or (n, channels) -> (n,) float32, channels averaged."""
     block = np.asarray(block, dtype=np.float32)
-    return block if block.ndim == 1 else block.mean(axis=1, dtype=np.float32)
+    if block.ndim == 1:
+        return block
+    if block.shape[1] == 1:
+        return block[:, 0]  # the mean of one channel is that channel, bit for bit
+    return block.mean(axis=1, dtype=np.float32)
 
 
 def _open_error(path: Path, e: Exception) -> AudioError:
@@ -113,8 +122,13 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
     def gen() -> Iterator[np.ndarray]:
         try:
             with sf.SoundFile(str(path)) as f:
+                pcm16 = f.subtype == "PCM_16"
                 while True:
-                    block = f.read(rate * block_s, dtype="float32", always_2d=True)
+                    if pcm16:
+                        block = f.read(rate * block_s, dtype="int16").astype(np.float32)
+                        block *= _PCM16_TO_FLOAT
+                    else:
+                        block = f.read(rate * block_s, dtype="float32")
                     if not len(block):
                         break
                     yield to_mono(block)

@@ -10,11 +10,12 @@ from __future__ import annotations
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, TextIO
-from xml.sax.saxutils import escape
+
+import numpy as np
 
 from .lipsync import Track
 from .visemes import CANONICAL, REST
@@ -30,6 +31,12 @@ def _s(t: float) -> str:
     return f"{t:.2f}"
 
 
+def _escape(text: str) -> str:
+    """XML character data, as xml.sax.saxutils.escape writes it (importing that module pulls in
+    urllib, http.client and ssl: 13 ms CPU of every export's start-up)."""
+    return text.replace("&", "&amp;").replace(">", "&gt;").replace("<", "&lt;")
+
+
 def _sound_file(track: Track) -> str:
     return str(Path(track.sound_file).resolve()) if track.sound_file else ""
 
@@ -41,7 +48,9 @@ def _cues(track: Track):
     for s, e, v in track.cues():
         s2, e2 = round(s, 2), round(e, 2)
         if out and (e2 <= s2 or out[-1][2] == v):
-            out[-1] = (out[-1][0], e2 if e2 > out[-1][1] else out[-1][1], out[-1][2])
+            last = out[-1]
+            if e2 > last[1]:
+                out[-1] = (last[0], e2, last[2])
             continue
         out.append((s2, e2, v))
     if out:
@@ -54,7 +63,8 @@ def write_json(track: Track, f: TextIO) -> None:
     f.write(f"    \"soundFile\": {json.dumps(_sound_file(track))},\n")
     f.write(f"    \"duration\": {_s(track.duration_ms / 1000)}\n  }},\n  \"mouthCues\": [\n")
     cues = _cues(track) or [(0.0, 0.0, REST[track.mouth_set])]
-    f.write(",\n".join(f"    {{ \"start\": {_s(s)}, \"end\": {_s(e)}, \"value\": {json.dumps(v)} }}"
+    names = {v: json.dumps(v) for v in {c[2] for c in cues}}
+    f.write(",\n".join(f"    {{ \"start\": {s:.2f}, \"end\": {e:.2f}, \"value\": {names[v]} }}"
                        for s, e, v in cues))
     f.write("\n  ]\n}\n")
 
@@ -67,10 +77,10 @@ def write_tsv(track: Track, f: TextIO) -> None:
 
 def write_xml(track: Track, f: TextIO) -> None:
     f.write('<?xml version="1.0" encoding="utf-8"?>\n<rhubarbResult>\n  <metadata>\n')
-    f.write(f"    <soundFile>{escape(_sound_file(track))}</soundFile>\n")
+    f.write(f"    <soundFile>{_escape(_sound_file(track))}</soundFile>\n")
     f.write(f"    <duration>{_s(track.duration_ms / 1000)}</duration>\n  </metadata>\n  <mouthCues>\n")
     for s, e, v in _cues(track) or [(0.0, 0.0, REST[track.mouth_set])]:
-        f.write(f'    <mouthCue start="{_s(s)}" end="{_s(e)}">{escape(v)}</mouthCue>\n')
+        f.write(f'    <mouthCue start="{_s(s)}" end="{_s(e)}">{_escape(v)}</mouthCue>\n')
     f.write("  </mouthCues>\n</rhubarbResult>\n")
 
 
@@ -89,25 +99,61 @@ def write_dat(track: Track, f: TextIO) -> None:
     f.write(f"{end} {REST[track.mouth_set]}\n")
 
 
+# Frames per write in the frames format, so hours of audio need no big string.
+_FRAMES_PER_WRITE = 4096
+
+
+@lru_cache(maxsize=None)
+def _spellings(decimals: int, as_repr: bool) -> list[str]:
+    """q / 10 ** decimals for q in 0..10 ** decimals, written as :func:`_spelled` writes it."""
+    scale = 10 ** decimals
+    if as_repr:
+        return [repr(round(q / scale, decimals)) for q in range(scale + 1)]
+    return [f"{q / scale:.{decimals}f}" for q in range(scale + 1)]
+
+
+def _spelled(values: np.ndarray, decimals: int, as_repr: bool, look_up: bool) -> list[str]:
+    """Float32 values rounded to ``decimals`` places (up to 4) and written as f"{v:.Nf}" writes
+    them, or with ``as_repr`` as repr(round(v, N)) does.
+
+    Formatting the numbers one by one was most of the frames format's time. ``look_up`` reads
+    values in [0, 1] from a table instead: a float32 times 10 ** N is exact in float64 and rint
+    rounds it half to even, as Python's formatting and round() do, so the strings are the same.
+    The table costs as much as formatting its 10 ** N + 1 entries, so it is for long tracks.
+    """
+    v = np.asarray(values, np.float64).reshape(-1)
+    if look_up and not np.signbit(v).any() and (v <= 1.0).all():
+        table = _spellings(decimals, as_repr)
+        return list(map(table.__getitem__, np.rint(v * 10.0 ** decimals).astype(np.int64).tolist()))
+    if as_repr:
+        return [repr(round(x, decimals)) for x in v.tolist()]
+    return [f"{x:.{decimals}f}" for x in v.tolist()]
+
+
 def write_frames(track: Track, f: TextIO) -> None:
-    """One entry per output frame; written entry by entry so hours of audio need no big string."""
+    """One entry per output frame."""
     head = {"model": {"name": track.model_name, "lookahead_ms": track.lookahead_ms},
             "soundFile": _sound_file(track), "duration": round(track.duration_ms / 1000, 3),
             "fps": track.fps, "mouth_set": track.mouth_set}
     f.write(json.dumps(head)[:-1] + ', "frames": [\n')
     names = [json.dumps(n) for n in track.names]
-    # One format string per entry (json.dumps per entry was most of an export's time). "{:.4f}"
-    # rounds correctly, as round(v, 4) in Frame.to_dict does, so the file's numbers read back
-    # equal to a live stream's.
-    row = ", ".join(json.dumps(n) + ": {:.4f}" for n in CANONICAL)
-    probs = track.probabilities.tolist()
-    intensity = track.intensity.tolist()
-    for k in range(len(track.viseme)):
-        p = row.format(*probs[k])
-        sep = ",\n" if k else ""
-        f.write(f'{sep}{{"frame": {k}, "t": {round((k + 0.5) / track.fps, 6)!r}, '
-                f'"viseme": {names[track.viseme[k]]}, "probabilities": {{{p}}}, '
-                f'"intensity": {round(intensity[k], 3)!r}}}')
+    entry = ('{"frame": %d, "t": %r, "viseme": %s, "probabilities": {'
+             + ", ".join(json.dumps(c).replace("%", "%%") + ": %s" for c in CANONICAL)
+             + '}, "intensity": %s}')
+    per = len(CANONICAL)
+    n, fps = len(track.viseme), track.fps
+    viseme = track.viseme.tolist()
+    look_up = n > 10 ** 4
+    for a in range(0, n, _FRAMES_PER_WRITE):
+        b = min(n, a + _FRAMES_PER_WRITE)
+        # "{:.4f}" rounds correctly, as round(v, 4) in Frame.to_dict does, so the file's
+        # numbers read back equal to a live stream's.
+        probs = _spelled(track.probabilities[a:b], 4, False, look_up)
+        intensity = _spelled(track.intensity[a:b], 3, True, look_up)
+        f.write((",\n" if a else "") + ",\n".join(
+            entry % (k, round((k + 0.5) / fps, 6), names[viseme[k]],
+                     *probs[(k - a) * per:(k - a + 1) * per], intensity[k - a])
+            for k in range(a, b)))
     f.write("\n]}\n")
 
 
@@ -178,6 +224,10 @@ def export_tree(src_root: str | Path, out_root: str | Path, fmt: str = "json", f
                 mouth_set: str = "canonical", jobs: int | None = None, model: str | None = None,
                 progress: bool = True, force: bool = False, timeline=None) -> BatchSummary:
     """Mirror ``src_root`` into ``out_root``: one track per audio file, in parallel, resumable."""
+    # Here, not at the top: multiprocessing costs every export 6 ms CPU of start-up, and only
+    # folders run in parallel.
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     from tqdm import tqdm
 
     from .audio import AudioError

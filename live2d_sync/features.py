@@ -12,6 +12,7 @@ Frame ``i`` describes hop ``i``, the 10 ms from ``i * hop_ms`` to ``(i + 1) * ho
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -20,7 +21,15 @@ N_STATIC = 14  # 13 MFCC + log-energy
 LOG_ENERGY_INDEX = 13
 # Floors keep log() finite on digital silence (-100 dB of a full-scale frame's energy).
 POWER_FLOOR = 1e-10
-_BLOCK_FRAMES = 512
+# Frames per block of the static features: blocks of 64 to 512 frames ran equally fast, and
+# 128 keeps a thread's working arrays (:class:`_Scratch`) at 1.3 MB.
+_BLOCK_FRAMES = 128
+# BLAS picks different kernels (and summation orders) for one row and for many, which would
+# make a value depend on the chunk it was computed in; matrix products therefore always run on
+# a multiple of this many rows, zero-padded, so every call stays on the same kernels.
+_MATMUL_ROWS = 64
+# rfft's ``out`` argument arrived in numpy 2.0; without it each block allocates its spectrum.
+_RFFT_OUT = int(np.__version__.split(".")[0]) >= 2
 
 
 @dataclass(frozen=True)
@@ -131,20 +140,36 @@ def dct_matrix(n_mfcc: int, n_mels: int) -> np.ndarray:
     return m
 
 
-def _rowwise_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a @ b whose rows do not depend on how many rows ``a`` has.
+class _Scratch:
+    """Working arrays for one block of frames, reused from block to block.
 
-    BLAS picks different kernels (and summation orders) for one row and for many, which would
-    make a value depend on the chunk it was computed in. Padding to a fixed block of rows
-    keeps every call on the same kernel.
+    Arrays allocated afresh for every block came from the kernel page by page each time (the
+    allocator hands large freed blocks back to it): half the features' CPU time went to page
+    faults. One set per thread, not per stream, so a server with a hundred streams keeps a few.
     """
-    block = 64
-    n = len(a)
-    if n % block == 0 and n:
-        return a @ b
-    pad = np.zeros(((n // block + 1) * block, a.shape[1]), dtype=a.dtype)
-    pad[:n] = a
-    return (pad @ b)[:n]
+
+    def __init__(self, win: int, n_fft: int, n_mels: int, n_mfcc: int):
+        rows = -(-_BLOCK_FRAMES // _MATMUL_ROWS) * _MATMUL_ROWS
+        n_bins = n_fft // 2 + 1
+        self.padded = np.zeros((rows, n_fft))        # columns from win on stay zero: the FFT's padding
+        self.spec = np.empty((rows, n_bins), np.complex128)
+        self.power = np.empty((rows, n_bins))
+        self.mel = np.empty((rows, n_mels))
+        self.mfcc = np.empty((rows, n_mfcc))
+
+
+_scratch = threading.local()
+
+
+def _scratch_for(cfg: "FeatureConfig") -> _Scratch:
+    key = (cfg.win, cfg.n_fft, cfg.n_mels, cfg.n_mfcc)
+    sets = getattr(_scratch, "sets", None)
+    if sets is None:
+        sets = _scratch.sets = {}
+    s = sets.get(key)
+    if s is None:
+        s = sets[key] = _Scratch(*key)
+    return s
 
 
 class FeatureStream:
@@ -187,14 +212,34 @@ class FeatureStream:
     def frames_emitted(self) -> int:
         return self._emitted
 
-    def _static(self, frames: np.ndarray) -> np.ndarray:
-        """(n, win) pre-emphasised samples -> (n, 14) MFCC + log-energy."""
-        energy = np.log(np.maximum(np.einsum("ij,ij->i", frames, frames), POWER_FLOOR))
-        spec = np.fft.rfft(frames * self._window, n=self.cfg.n_fft, axis=1)
-        power = spec.real ** 2 + spec.imag ** 2
-        logmel = np.log(np.maximum(_rowwise_matmul(power, self._mel), POWER_FLOOR))
-        mfcc = _rowwise_matmul(logmel, self._dct)
-        return np.concatenate([mfcc, energy[:, None]], axis=1)
+    def _static_into(self, frames: np.ndarray, out: np.ndarray) -> None:
+        """(n, win) pre-emphasised samples (n <= _BLOCK_FRAMES) -> MFCC + log-energy into (n, 14) ``out``."""
+        cfg, s = self.cfg, _scratch_for(self.cfg)
+        n = len(frames)
+        rows = -(-n // _MATMUL_ROWS) * _MATMUL_ROWS
+        energy = out[:, LOG_ENERGY_INDEX]
+        np.einsum("ij,ij->i", frames, frames, out=energy)
+        np.log(np.maximum(energy, POWER_FLOOR, out=energy), out=energy)
+        padded = s.padded[:n]
+        k = min(cfg.win, cfg.n_fft)  # a window longer than the FFT is cut to it, as rfft's n= does
+        np.multiply(frames[:, :k], self._window[:k], out=padded[:, :k])
+        if _RFFT_OUT:
+            spec = np.fft.rfft(padded, axis=1, out=s.spec[:n])
+        else:
+            spec = np.fft.rfft(padded, axis=1)
+        # real ** 2 + imag ** 2, squaring the spectrum in place (it is not needed after).
+        parts = spec.view(np.float64)
+        np.square(parts, out=parts)
+        power = s.power[:rows]
+        np.add(parts[:, 0::2], parts[:, 1::2], out=power[:n])
+        power[n:] = 0.0
+        mel = s.mel[:rows]
+        np.matmul(power, self._mel, out=mel)
+        np.log(np.maximum(mel, POWER_FLOOR, out=mel), out=mel)
+        mel[n:] = 0.0
+        mfcc = s.mfcc[:rows]
+        np.matmul(mel, self._dct, out=mfcc)
+        out[:, :cfg.n_mfcc] = mfcc[:n]
 
     def static_features(self, windows: np.ndarray) -> np.ndarray:
         """(n, win) windows -> (n, 14) statics, in cache-sized blocks.
@@ -203,10 +248,10 @@ class FeatureStream:
         are independent, so neither the blocks nor which stream a row came from change values
         (a batcher may stack many streams' windows into one call).
         """
-        if not len(windows):
-            return np.zeros((0, N_STATIC))
-        return np.concatenate([self._static(np.ascontiguousarray(windows[i:i + _BLOCK_FRAMES]))
-                               for i in range(0, len(windows), _BLOCK_FRAMES)])
+        out = np.empty((len(windows), N_STATIC))
+        for i in range(0, len(windows), _BLOCK_FRAMES):
+            self._static_into(windows[i:i + _BLOCK_FRAMES], out[i:i + _BLOCK_FRAMES])
+        return out
 
     def _windows_from_buffer(self, n_total_frames: int) -> np.ndarray:
         """Take the windows of frames up to ``n_total_frames`` out of the buffer: (n, win) view."""
@@ -230,15 +275,18 @@ class FeatureStream:
         self._hist = np.concatenate([self._hist, new_static]) if len(new_static) else self._hist
         if n_final <= self._emitted:
             return np.zeros((0, cfg.dim), dtype=np.float32)
-        idx = np.arange(self._emitted, n_final)
+        n_rows = n_final - self._emitted
         last = (n_known if n_known is not None else self._static_done) - 1
+        # Frames emitted - d .. n_final - 1 + d, the stream's first and last frames repeated
+        # past its ends; frame i + offset is then row d + offset of a slice, not a gather.
+        # np.minimum/maximum: np.clip's argument checks cost more than the work on 2 rows.
+        j = np.minimum(np.maximum(np.arange(self._emitted - d, n_final + d), 0), last) - self._hist_start
+        around = self._hist[j]
 
         def at(offset):
-            # np.minimum/maximum: np.clip's argument checks cost more than the work on 2 rows.
-            j = np.minimum(np.maximum(idx + offset, 0), last) - self._hist_start
-            return self._hist[j]
+            return around[d + offset:d + offset + n_rows]
 
-        num = np.zeros((len(idx), N_STATIC))
+        num = np.zeros((n_rows, N_STATIC))
         for n in range(1, d + 1):
             num += n * (at(n) - at(-n))
         delta = num / (2.0 * sum(n * n for n in range(1, d + 1))) if d else np.zeros_like(num)
@@ -260,7 +308,10 @@ class FeatureStream:
         keep_from = max(0, n_final - d - self._hist_start)
         self._hist = self._hist[keep_from:]
         self._hist_start += keep_from
-        return np.concatenate([static, delta], axis=1).astype(np.float32)
+        out = np.empty((n_rows, cfg.dim), np.float32)
+        out[:, :N_STATIC] = static
+        out[:, N_STATIC:] = delta
+        return out
 
     def push(self, samples: np.ndarray) -> np.ndarray:
         """(n,) float32 at ``cfg.sample_rate`` -> (m, 28) float32 feature frames now final."""
@@ -271,14 +322,23 @@ class FeatureStream:
         if self.finished:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
         cfg = self.cfg
-        x = np.asarray(samples, dtype=np.float64).reshape(-1)
+        x = np.asarray(samples).reshape(-1)
+        if x.dtype != np.float32:
+            x = np.asarray(x, dtype=np.float64)
         if not len(x):
             return np.zeros((0, cfg.win))
-        emph = np.empty_like(x)
-        emph[0] = x[0] - cfg.preemphasis * self._prev
-        emph[1:] = x[1:] - cfg.preemphasis * x[:-1]
+        # Pre-emphasis straight into the new buffer, in float64 (the ufuncs cast float32
+        # exactly): one pass over the block instead of a converted copy, a product, a
+        # difference and a concatenation.
+        kept = len(self._buf)
+        buf = np.empty(kept + len(x))
+        buf[:kept] = self._buf
+        emph = buf[kept:]
+        emph[0] = float(x[0]) - cfg.preemphasis * self._prev
+        np.multiply(x[:-1], cfg.preemphasis, out=emph[1:], dtype=np.float64)
+        np.subtract(x[1:], emph[1:], out=emph[1:], dtype=np.float64)
         self._prev = float(x[-1])
-        self._buf = np.concatenate([self._buf, emph])
+        self._buf = buf
         self._samples_in += len(x)
         # Frames whose whole window is buffered: those ending at or before the buffer's end.
         n_avail = self._static_done + max(0, (len(self._buf) - cfg.win) // cfg.hop + 1)

@@ -7,6 +7,7 @@ stream's frames are equal by construction, and memory stays flat on files of hou
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,13 +255,21 @@ class LipSync:
 
     def _intensity(self, log_energy: np.ndarray) -> np.ndarray:
         db = log_energy * _DB_PER_LOG
+        if not len(db):
+            return np.zeros(0, np.float32)
         decay = PEAK_DECAY_DB_PER_S * self.features_cfg.hop_ms / 1000.0
-        out = np.empty(len(db), np.float32)
-        peak = self._peak_db
-        for i, v in enumerate(db.tolist()):
-            peak = v if peak is None else max(v, peak - decay)
-            out[i] = v - peak
-        self._peak_db = peak
+
+        # max(v, peak - decay) with the same arithmetic and ties, but without a builtin call
+        # per hop: the recursion is a Python step per hop, and this halves its cost.
+        def step(peak, v):
+            return q if (q := peak - decay) > v else v
+
+        if self._peak_db is None:
+            peaks = list(itertools.accumulate(db.tolist(), step))
+        else:
+            peaks = list(itertools.accumulate(db.tolist(), step, initial=self._peak_db))[1:]
+        self._peak_db = peaks[-1]
+        out = (db - np.array(peaks)).astype(np.float32)
         return np.clip(1.0 + out / INTENSITY_RANGE_DB, 0.0, 1.0).astype(np.float32)
 
     def _hop_of(self, k: np.ndarray | int):
@@ -383,14 +392,17 @@ class Track:
         n = len(self.viseme)
         if not n:
             return [(0.0, round(self.duration_ms / 1000.0, 3), self.names[0])] if self.duration_ms > 0 else []
-        change = np.flatnonzero(np.diff(self.viseme)) + 1
-        starts = np.concatenate([[0], change])
-        ends = np.concatenate([change, [n]])
+        change = (np.flatnonzero(np.diff(self.viseme)) + 1).tolist()
+        starts = [0] + change
+        ends = change + [n]
         end_s = self.duration_ms / 1000.0
-        for a, b in zip(starts, ends):
-            s = a / self.fps
-            e = end_s if b == n else b / self.fps
-            out.append((round(float(s), 3), round(float(max(e, s)), 3), self.names[self.viseme[a]]))
+        fps, names = self.fps, self.names
+        # Python ints and floats: the same divisions and roundings as on numpy scalars, at a
+        # fraction of the cost per cue.
+        for a, b, v in zip(starts, ends, self.viseme[starts].tolist()):
+            s = a / fps
+            e = end_s if b == n else b / fps
+            out.append((round(s, 3), round(s if s > e else e, 3), names[v]))
         return out
 
 
@@ -520,7 +532,7 @@ def track_file(path: str | Path, fps: int = 24, mouth_set: str = "canonical", mo
     def watched():
         for b in blocks:
             if len(b):
-                peak[0] = max(peak[0], float(np.max(np.abs(b))))
+                peak[0] = max(peak[0], float(b.max()), -float(b.min()))  # max |b| without a copy
             yield b
         if ls.duration_ms == 0:
             raise AudioError(f"{path}: contains no audio samples")

@@ -12,13 +12,16 @@ Resampling from 100 Hz hops to the output rate sits between 2 and 3 (in :mod:`li
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 # The rest mouth is index 0 of every mouth set (Neutral, X, rest).
 REST_CLASS = 0
+# The noise filter decides fewer pending hops than this in a loop (a live stream's few per
+# push: the array form's dozen numpy calls cost 15 us there), more with arrays (a file's
+# blocks: the loop was the slowest pass of an export).
+_LOOP_HOPS = 64
 
 
 @dataclass(frozen=True)
@@ -87,40 +90,67 @@ class NoiseFilter:
 
     def reset(self) -> None:
         self._current = REST_CLASS
-        self._pending: deque[int] = deque()
+        self._pending: list[int] = []
 
-    def _need(self, label: int) -> int:
-        return self.cfg.closed_filter_hops if label == self.closed_index else self.cfg.filter_hops
+    def _decide(self, final: bool) -> np.ndarray:
+        """Labels of the pending hops that are final (at the end, of all of them)."""
+        if len(self._pending) < _LOOP_HOPS:
+            return np.array(self._decide_loop(final), dtype=np.int64)
+        return self._decide_arrays(final)
 
-    def _decide(self, final: bool) -> list[int]:
-        out = []
-        look = self.cfg.filter_hops
-        while self._pending and (len(self._pending) >= look or final):
-            head = self._pending[0]
+    def _decide_loop(self, final: bool) -> list[int]:
+        p, out, look = self._pending, [], self.cfg.filter_hops
+        i = 0
+        while i < len(p) and (len(p) - i >= look or final):
+            head = p[i]
             if head != self._current:
-                need = self._need(head)
+                need = self.cfg.closed_filter_hops if head == self.closed_index else self.cfg.filter_hops
                 run = 0
-                for v in self._pending:
-                    if v != head or run >= need:
+                for v in p[i:i + max(need, 0)]:
+                    if v != head:
                         break
                     run += 1
                 # At the very end a run cut short by the end of the audio still counts.
-                if run >= need or (final and run == len(self._pending)):
+                if run >= need or (final and run == len(p) - i):
                     self._current = head
             out.append(self._current)
-            self._pending.popleft()
+            i += 1
+        del p[:i]
+        return out
+
+    def _decide_arrays(self, final: bool) -> np.ndarray:
+        """:meth:`_decide_loop` on arrays, for the thousands of hops of a file's block."""
+        p = np.array(self._pending, dtype=np.int64)
+        n_all = len(p)
+        n = n_all if final else min(n_all, max(0, n_all - self.cfg.filter_hops + 1))
+        if not n:
+            return np.zeros(0, np.int64)
+        # Length of the run of equal labels starting at each hop, to the end of the pending ones.
+        run_ends = np.append(np.flatnonzero(p[1:] != p[:-1]) + 1, n_all)
+        i = np.arange(n)
+        run = run_ends[np.searchsorted(run_ends, i, side="right")] - i
+        need = np.where(p[:n] == self.closed_index, self.cfg.closed_filter_hops, self.cfg.filter_hops)
+        takes = run >= need
+        if final:
+            takes |= run == n_all - i
+        # Taking a hop's label when it already is the current one changes nothing, so the
+        # label shown is that of the last hop so far that passed, or the current one.
+        last = np.maximum.accumulate(np.where(takes, i, -1))
+        out = np.where(last >= 0, p[np.maximum(last, 0)], self._current).astype(np.int64)
+        self._current = int(out[-1])
+        del self._pending[:n]
         return out
 
     def push(self, labels: np.ndarray) -> np.ndarray:
         if not self.cfg.noise_filter:
             return labels
-        self._pending.extend(int(v) for v in labels)
-        return np.array(self._decide(False), dtype=np.int64)
+        self._pending += np.asarray(labels).tolist()
+        return self._decide(False)
 
     def flush(self) -> np.ndarray:
         if not self.cfg.noise_filter:
             return np.zeros(0, dtype=np.int64)
-        return np.array(self._decide(True), dtype=np.int64)
+        return self._decide(True)
 
 
 class MinimumHold:

@@ -70,3 +70,19 @@ def test_pcm_decoding():
         pcm_to_float(b"\x00\x01\x02", "pcm16")
     with pytest.raises(AudioError, match="NaN"):
         pcm_to_float(np.array([np.nan], "<f4").tobytes(), "f32")
+
+
+@pytest.mark.parametrize("fmt,channels", [("WAV", 1), ("WAV", 2), ("FLAC", 1), ("AIFF", 2)])
+def test_16_bit_pcm_decodes_to_libsndfiles_own_floats(tmp_path, fmt, channels):
+    """16-bit files are read as integers and scaled here; the samples equal libsndfile's floats."""
+    from live2d_sync.audio import iter_file_blocks, to_mono
+
+    rng = np.random.default_rng(0)
+    x = rng.integers(-32768, 32768, size=(50000, channels)).astype(np.int16)
+    x[:4, 0] = [-32768, 32767, 0, -1]
+    p = tmp_path / f"a.{fmt.lower()}"
+    sf.write(p, x, 16000, format=fmt, subtype="PCM_16")
+    rate, blocks = iter_file_blocks(p, block_s=1)
+    got = np.concatenate(list(blocks))
+    want = to_mono(sf.read(p, dtype="float32", always_2d=True)[0])
+    assert rate == 16000 and got.dtype == np.float32 and np.array_equal(got, want)

@@ -107,3 +107,42 @@ def test_frames_file_entries_equal_stream_frames(track):
     """Each entry of the frames file is exactly the stream's Frame.to_dict for that frame."""
     d = json.loads(format_track(track, "frames"))
     assert d["frames"] == [f.to_dict() for f in track.frames]
+
+
+def test_numbers_looked_up_are_the_numbers_formatted():
+    """The frames format's table of spelled numbers gives exactly what formatting each gives,
+    ties (0.03125, 0.0625) included; values outside [0, 1] are formatted one by one."""
+    import numpy as np
+
+    from live2d_sync.export import _spelled
+
+    rng = np.random.default_rng(0)
+    v = np.concatenate([rng.random(200000), np.arange(10001) / 10000, (np.arange(20000) + 0.5) / 20000,
+                        [0.0, 1.0, 0.03125, 0.0625, 0.0005, 0.9995]]).astype(np.float32)
+    assert _spelled(v, 4, False, True) == [f"{x:.4f}" for x in v.tolist()]
+    assert _spelled(v, 3, True, True) == [repr(round(x, 3)) for x in v.tolist()]
+    odd = np.array([-0.0, -1e-6, 1.00007, 0.5], np.float32)
+    assert _spelled(odd, 4, False, True) == [f"{x:.4f}" for x in odd.tolist()]
+
+
+def test_long_frames_file_entries_equal_stream_frames():
+    """A track long enough for the table look-ups still writes each frame's Frame.to_dict."""
+    import numpy as np
+
+    from live2d_sync.lipsync import Track
+
+    rng = np.random.default_rng(1)
+    n = 12000
+    p = rng.dirichlet(np.ones(len(CANONICAL)) * 0.3, size=n).astype(np.float32)
+    t = Track(60, "rhubarb", n * 1000 / 60, rng.integers(0, 9, n), p, rng.random(n).astype(np.float32), 72.5, "m")
+    d = json.loads(format_track(t, "frames"))
+    assert d["frames"] == [f.to_dict() for f in t.frames]
+
+
+def test_xml_escaping_is_saxutils():
+    from xml.sax.saxutils import escape
+
+    from live2d_sync.export import _escape
+
+    for s in ("a&b<c>d", "&amp;<<>>", "plain", "\"quotes' & <tags>", ""):
+        assert _escape(s) == escape(s)

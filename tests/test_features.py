@@ -89,3 +89,40 @@ def test_vocal_tract_warp_keeps_the_band_and_raises_formants():
     assert band[0.88] < band[1.0] < band[1.12]
     assert np.array_equal(compute_features(tone, cfg, vtlp_alpha=1.0), compute_features(tone, cfg))
     assert not np.allclose(compute_features(tone, cfg, vtlp_alpha=1.1), compute_features(tone, cfg))
+
+
+def _plain_features(audio, cfg=FeatureConfig()):
+    """The features written out directly, all frames at once: pre-emphasis, zero-padded windows,
+    rfft, power, mel, log, DCT (matrix products on 64-row multiples, as the stream runs them),
+    log-energy and deltas with the edge frames repeated."""
+    x = np.asarray(audio, np.float64)
+    emph = np.concatenate([[0.0] * cfg.left_pad, [x[0]], x[1:] - cfg.preemphasis * x[:-1]])
+    n = -(-len(x) // cfg.hop)
+    emph = np.concatenate([emph, np.zeros(max(0, (n - 1) * cfg.hop + cfg.win - len(emph)))])
+    frames = np.stack([emph[i * cfg.hop:i * cfg.hop + cfg.win] for i in range(n)])
+
+    def products(a, b):
+        pad = np.zeros((-(-len(a) // 64) * 64, a.shape[1]))
+        pad[:len(a)] = a
+        return (pad @ b)[:len(a)]
+
+    spec = np.fft.rfft(frames * np.hamming(cfg.win), n=cfg.n_fft, axis=1)
+    power = spec.real ** 2 + spec.imag ** 2
+    logmel = np.log(np.maximum(products(power, mel_filterbank(cfg).T.copy()), 1e-10))
+    from live2d_sync.features import dct_matrix
+
+    static = np.concatenate([products(logmel, dct_matrix(cfg.n_mfcc, cfg.n_mels)),
+                             np.log(np.maximum(np.einsum("ij,ij->i", frames, frames), 1e-10))[:, None]], axis=1)
+    d = cfg.delta_frames
+    at = lambda o: static[np.clip(np.arange(n) + o, 0, n - 1)]  # noqa: E731
+    num = np.zeros_like(static)
+    for k in range(1, d + 1):
+        num += k * (at(k) - at(-k))
+    return np.concatenate([static, num / (2.0 * sum(k * k for k in range(1, d + 1)))], axis=1).astype(np.float32)
+
+
+def test_features_are_bit_identical_to_the_plain_formula(speech_16k):
+    """Blocks, reused work arrays and in-place steps change no bit of the features."""
+    assert np.array_equal(compute_features(speech_16k), _plain_features(speech_16k))
+    cfg = FeatureConfig(win_ms=40)  # a window longer than the FFT is cut to it
+    assert np.array_equal(compute_features(speech_16k[:20000], cfg), _plain_features(speech_16k[:20000], cfg))

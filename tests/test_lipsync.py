@@ -187,3 +187,21 @@ def test_a_long_pause_makes_the_model_forget_what_came_before(speech_16k):
     assert np.array_equal(t1.viseme[first:], t2.viseme[first:])
     assert np.array_equal(t1.probabilities[first:], t2.probabilities[first:])
     assert not np.array_equal(t1.probabilities[:first], t2.probabilities[:first])
+
+
+def test_intensity_follows_the_decaying_peak_in_any_chunking():
+    """Mouth opening: each hop's level against a peak that decays by a fixed step per hop,
+    the same hop by hop as in blocks."""
+    from live2d_sync.lipsync import _DB_PER_LOG, INTENSITY_RANGE_DB, PEAK_DECAY_DB_PER_S
+
+    rng = np.random.default_rng(2)
+    log_energy = rng.normal(-5, 3, 3000)
+    decay = PEAK_DECAY_DB_PER_S * 10 / 1000.0
+    want, peak = [], None
+    for v in (log_energy * _DB_PER_LOG).tolist():
+        peak = v if peak is None else max(v, peak - decay)
+        want.append(v - peak)
+    want = np.clip(1.0 + np.array(want, np.float32) / INTENSITY_RANGE_DB, 0.0, 1.0).astype(np.float32)
+    ls = LipSync()
+    got = np.concatenate([ls._intensity(log_energy[a:b]) for a, b in ((0, 1), (1, 1), (1, 700), (700, 3000))])
+    assert got.dtype == np.float32 and np.array_equal(got, want)
