@@ -24,7 +24,7 @@ from .visemes import read_phones, write_phones
 CORPUS_SAMPLE_RATE = 16000
 DROPPED_FILE = "dropped.txt"
 # Every engine that reports exact phone timings, in the order a build renders them.
-ENGINES = ("flite", "festival", "festival-foreign", "espeak", "piper", "piper-accents")
+ENGINES = ("flite", "festival", "festival-foreign", "espeak", "piper", "piper-accents", "kokoro")
 MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "origin",
                     "engine", "voice", "rate_pct", "pitch_pct", "sentence")
 
@@ -35,6 +35,10 @@ FESTIVAL_DIPHONE_VARIANTS = ((100, 100), (85, 100), (118, 100))
 ESPEAK_VARIANTS = ((100, 100), (80, 90), (120, 110), (110, 70), (90, 130))
 # Piper has no pitch control; its prosody noise varies per sentence instead (see tts_piper).
 PIPER_VARIANTS = ((100, 100), (85, 100), (115, 100), (125, 100), (92, 100))
+# Kokoro has a speed control and no pitch control either. Each sentence is read by one of its
+# voices (drawn per sentence, as espeak's speaker variants are): a neural voice renders at
+# about twice real time on one core, so every voice reading every sentence would take hours.
+KOKORO_VARIANTS = ((100, 100), (88, 100), (112, 100), (122, 100))
 # espeak-ng has eight English accents and a dozen speaker variants of each; every sentence
 # takes one variant per accent, so all 104 combinations are heard without rendering each.
 ESPEAK_SPEAKERS = ("", "+m1", "+m3", "+m5", "+m7", "+f1", "+f2", "+f3", "+f4", "+f5")
@@ -83,7 +87,19 @@ def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple
             plan += [("piper", v, PIPER_VARIANTS) for v in voices]
         if "piper-accents" in engines:
             plan += [("piper-accents", f"{v}+{a}", PIPER_VARIANTS) for v in voices for a in tts_piper.PIPER_ACCENTS]
+    if "kokoro" in engines and have["kokoro"]:
+        plan.append(("kokoro", "", KOKORO_VARIANTS))
     return plan
+
+
+def _speaker(engine: str, name: str, rng: random.Random) -> str:
+    """The voice that reads one sentence for a plan entry (some entries draw it per sentence)."""
+    if engine == "espeak":
+        return name + rng.choice(ESPEAK_SPEAKERS)
+    if engine == "kokoro":
+        from . import tts_kokoro
+        return rng.choice(tts_kokoro.VOICES)
+    return name
 
 
 def _seed(*parts: str) -> int:
@@ -179,7 +195,7 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
         per_voice: dict[tts.Voice, list[Sentence]] = {}
         for s in sentences:
             rng = random.Random(_seed(engine, name, s.id, *([str(seed)] if seed else [])))
-            speaker = name + (rng.choice(ESPEAK_SPEAKERS) if engine == "espeak" else "")
+            speaker = _speaker(engine, name, rng)
             for rate, pitch in rng.sample(variants, min(variants_per_voice, len(variants))):
                 v = tts.Voice(engine, speaker, rate, pitch)
                 if f"{v.id}__{s.id}" not in done and f"{v.id}__{s.id}" not in dropped:

@@ -5,7 +5,8 @@ Each engine renders a sentence to a WAV file and returns the phones it spoke wit
 engines' own lower-case radio/ARPAbet spelling (``pau``, ``ax``, ``ah``, ...), which
 :mod:`live2d_sync.visemes` understands. Flite and festival are driven through their command
 lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`); Piper's neural voices
-through its Python package (:mod:`live2d_sync.tts_piper`). ``festival-foreign`` is festival's
+through its Python package (:mod:`live2d_sync.tts_piper`); Kokoro-82M's through onnxruntime
+(:mod:`live2d_sync.tts_kokoro`). ``festival-foreign`` is festival's
 Italian, Czech and Finnish voices reading English text, their phones folded onto ARPAbet.
 """
 from __future__ import annotations
@@ -228,12 +229,15 @@ def available_engines() -> dict[str, bool]:
     from . import tts_piper
 
     piper_ok = tts_piper.available()
+    from . import tts_kokoro
+
     return {"flite": shutil.which("flite") is not None,
             "festival": shutil.which("festival") is not None,
             "festival-foreign": shutil.which("festival") is not None and bool(installed_foreign_voices()),
             "espeak": espeak_ok,
             "piper": piper_ok,
-            "piper-accents": piper_ok}
+            "piper-accents": piper_ok,
+            "kokoro": tts_kokoro.available()}
 
 
 def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
@@ -256,4 +260,7 @@ def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones
         return [tts_piper.synthesize(text, wav, voice.name, voice.rate_pct,
                                      seed=int(hashlib.sha1(f"{voice.id}|{text}".encode()).hexdigest()[:8], 16))
                 for text, wav in items]
+    if voice.engine == "kokoro":
+        from . import tts_kokoro
+        return [tts_kokoro.synthesize(text, wav, voice.name, voice.rate_pct) for text, wav in items]
     raise SynthesisError(f"unknown engine {voice.engine!r}")
