@@ -9,8 +9,8 @@ from live2d_sync import corpus, tts
 from live2d_sync import tts_kokoro as tk
 from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
-VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
-          "UW", "AX"}
+from closures import CLOSURE_SENTENCE, closure_margins
+
 # Kokoro renders the same audio for the same input. On this sentence, the closures' mean margin
 # under their vowels was 9.6-13.3 dB for the five voices with the 50 ms lead correction, 3.5-8.5
 # with 25 or 75 ms and -2 to -5 (closures louder) with none: the bound fails a lead 25 ms off.
@@ -96,24 +96,10 @@ def test_render_covers_the_file_and_every_phone_has_a_mouth(tmp_path):
 @needs_kokoro
 def test_closed_lips_are_quieter_than_the_vowels_around_them(tmp_path):
     for voice in tk.VOICES:
-        _check_closures(tmp_path / f"{voice}.wav", voice)
-
-
-def _check_closures(wav, voice):
-    phones = tk.synthesize("Mama papa baby. My mom bought a big map of the bump.", wav, voice)
-    audio, rate = sf.read(str(wav))
-
-    def db(s, e):
-        seg = audio[int(round(s * rate)):int(round(e * rate))]
-        return 10 * np.log10(np.mean(seg * seg) + 1e-12)
-
-    margins = []
-    for k in range(1, len(phones) - 1):
-        s, e, p = phones[k]
-        if _base(p) in ("M", "B", "P") and _base(phones[k - 1][2]) in VOWELS and _base(phones[k + 1][2]) in VOWELS:
-            margins.append((db(*phones[k - 1][:2]) + db(*phones[k + 1][:2])) / 2 - db(s, e))
-    assert len(margins) >= 5
-    assert np.mean(margins) > MIN_CLOSURE_MARGIN_DB, (voice, margins)
+        wav = tmp_path / f"{voice}.wav"
+        margins = closure_margins(tk.synthesize(CLOSURE_SENTENCE, wav, voice), wav)
+        assert len(margins) >= 5
+        assert np.mean(margins) > MIN_CLOSURE_MARGIN_DB, (voice, margins)
 
 
 @needs_kokoro

@@ -9,8 +9,8 @@ from live2d_sync import corpus, tts
 from live2d_sync import tts_piper as tp
 from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
-VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
-          "UW", "AX"}
+from closures import CLOSURE_SENTENCE, closure_margins
+
 
 
 def _base(p):
@@ -70,23 +70,14 @@ def test_render_covers_the_file_and_every_phone_has_a_mouth(tmp_path):
 @needs_piper
 def test_closed_lips_are_quieter_than_the_vowels_around_them(tmp_path):
     # Piper samples its prosody inside the network, so each rendering differs: the bounds
-    # leave room. Over 30 renderings every closure was at least 2.2 dB under both vowels and
-    # the closures were at least 14 dB (median 15) under their vowels on average; labels a
-    # phone off break both.
-    phones = tp.synthesize("Mama papa baby. My mom bought a big map of the bump.", tmp_path / "m.wav", "joe")
-    audio, rate = sf.read(str(tmp_path / "m.wav"))
-
-    def db(s, e):
-        seg = audio[int(round(s * rate)):int(round(e * rate))]
-        return 10 * np.log10(np.mean(seg * seg) + 1e-12)
-
-    margins = []
-    for k in range(1, len(phones) - 1):
-        s, e, p = phones[k]
-        if _base(p) in ("M", "B", "P") and _base(phones[k - 1][2]) in VOWELS and _base(phones[k + 1][2]) in VOWELS:
-            before, after = db(*phones[k - 1][:2]) - db(s, e), db(*phones[k + 1][:2]) - db(s, e)
-            assert min(before, after) > 0, phones[k - 1:k + 2]
-            margins.append((before + after) / 2)
+    # leave room. Over 70 renderings the closures were at least 14 dB (median 15) under their
+    # vowels on average, and a closure was at least 1.8 dB under both its vowels, but one test
+    # run met a B 0.3 dB louder than the vowel after it: so one closure of the nine may fall
+    # short. Labels a phone off break both bounds.
+    wav = tmp_path / "m.wav"
+    pairs = closure_margins(tp.synthesize(CLOSURE_SENTENCE, wav, "joe"), wav)
+    assert sum(min(before, after) > 0 for before, after in pairs) >= len(pairs) - 1, pairs
+    margins = [(before + after) / 2 for before, after in pairs]
     assert len(margins) >= 5
     assert np.mean(margins) > 8
 

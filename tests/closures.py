@@ -1,0 +1,31 @@
+"""Shared check for the synthesizer tests: are the lips closed where the labels say?"""
+from __future__ import annotations
+
+import numpy as np
+import soundfile as sf
+
+from live2d_sync.visemes import split_phone
+
+VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
+          "UW", "AX"}
+# Every lip closure between two vowels in it: a label a phone off puts a vowel where the
+# closure is, and a closure is the quietest stretch of a vowel-closure-vowel.
+CLOSURE_SENTENCE = "Mama papa baby. My mom bought a big map of the bump."
+
+
+def closure_margins(phones, wav) -> list[tuple[float, float]]:
+    """[(dB of the vowel before over the closure, dB of the vowel after over it)] for every
+    M, B or P labelled between two vowels in ``wav``."""
+    audio, rate = sf.read(str(wav))
+
+    def db(s, e):
+        seg = audio[int(round(s * rate)):int(round(e * rate))]
+        return 10 * np.log10(np.mean(seg * seg) + 1e-12)
+
+    out = []
+    for k in range(1, len(phones) - 1):
+        s, e, p = phones[k]
+        if (split_phone(p)[0] in ("M", "B", "P") and split_phone(phones[k - 1][2])[0] in VOWELS
+                and split_phone(phones[k + 1][2])[0] in VOWELS):
+            out.append((db(*phones[k - 1][:2]) - db(s, e), db(*phones[k + 1][:2]) - db(s, e)))
+    return out
