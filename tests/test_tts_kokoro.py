@@ -7,19 +7,14 @@ import soundfile as sf
 
 from live2d_sync import corpus, tts
 from live2d_sync import tts_kokoro as tk
-from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
-from closures import CLOSURE_SENTENCE, closure_margins
+from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, closure_margins
 
 # Kokoro renders the same audio for the same input. On this sentence, the closures' mean margin
 # under their vowels was 9.6-13.3 dB for the five voices with the 50 ms lead correction, 3.5-8.5
 # with 25 or 75 ms and -2 to -5 (closures louder) with none: the bound fails a lead 25 ms off.
 MIN_CLOSURE_MARGIN_DB = 8.0
 VOCAB = {c: i for i, c in enumerate("ˈˌː AIOWYʤʧbmpəɪlɹ.,ɑæ")}
-
-
-def _base(p):
-    return split_phone(p)[0]
 
 
 def test_diphthongs_and_affricates_are_one_symbol():
@@ -80,17 +75,8 @@ def test_render_covers_the_file_and_every_phone_has_a_mouth(tmp_path):
              "Joshua's choice: a beige pleasure boat, or the usual bus?"]
     for i, text in enumerate(texts):
         wav = tmp_path / f"{i}.wav"
-        phones = tk.synthesize(text, wav, tk.VOICES[i])
-        info = sf.info(str(wav))
-        assert info.samplerate == tk.SAMPLE_RATE
-        assert phones[0][0] == 0.0
-        assert phones[-1][1] == pytest.approx(info.frames / info.samplerate, abs=1e-6)
-        for (_, e0, _), (s1, _, _) in zip(phones, phones[1:]):
-            assert e0 == pytest.approx(s1, abs=1e-9)
-        for s, e, p in phones:
-            assert e > s
-            assert _base(p) in KNOWN_PHONES or p == "sil", p
-        assert phones[-1][2] == "sil"
+        assert_covers_the_file(tk.synthesize(text, wav, tk.VOICES[i]), wav)
+        assert sf.info(str(wav)).samplerate == tk.SAMPLE_RATE
 
 
 @needs_kokoro

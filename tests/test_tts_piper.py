@@ -9,7 +9,7 @@ from live2d_sync import corpus, tts
 from live2d_sync import tts_piper as tp
 from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
-from closures import CLOSURE_SENTENCE, closure_margins
+from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, closure_margins
 
 
 
@@ -55,16 +55,7 @@ def test_render_covers_the_file_and_every_phone_has_a_mouth(tmp_path):
              "Joshua's choice: a beige pleasure boat, or the usual bus?"]
     for i, text in enumerate(texts):
         wav = tmp_path / f"{i}.wav"
-        phones = tp.synthesize(text, wav, "joe", seed=i)
-        info = sf.info(str(wav))
-        assert phones[0][0] == 0.0
-        assert phones[-1][1] == pytest.approx(info.frames / info.samplerate, abs=1e-6)
-        for (_, e0, _), (s1, _, _) in zip(phones, phones[1:]):
-            assert e0 == pytest.approx(s1, abs=1e-9)
-        for s, e, p in phones:
-            assert e > s
-            assert _base(p) in KNOWN_PHONES or p == "sil", p
-    assert [p for _, _, p in phones][-1] == "sil"
+        assert_covers_the_file(tp.synthesize(text, wav, "joe", seed=i), wav)
 
 
 @needs_piper

@@ -1,10 +1,12 @@
-"""Shared check for the synthesizer tests: are the lips closed where the labels say?"""
+"""Checks shared by the synthesizer tests: do the labels cover the audio, and are the lips
+closed where they say?"""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import soundfile as sf
 
-from live2d_sync.visemes import split_phone
+from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
 VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
           "UW", "AX"}
@@ -29,3 +31,16 @@ def closure_margins(phones, wav) -> list[tuple[float, float]]:
                 and split_phone(phones[k + 1][2])[0] in VOWELS):
             out.append((db(*phones[k - 1][:2]) - db(s, e), db(*phones[k + 1][:2]) - db(s, e)))
     return out
+
+
+def assert_covers_the_file(phones, wav) -> None:
+    """Contiguous phones from 0 to the end of ``wav``, each with a mouth, ending in a pause."""
+    info = sf.info(str(wav))
+    assert phones[0][0] == 0.0
+    assert phones[-1][1] == pytest.approx(info.frames / info.samplerate, abs=1e-6)
+    for (_, e0, _), (s1, _, _) in zip(phones, phones[1:]):
+        assert e0 == pytest.approx(s1, abs=1e-9)
+    for s, e, p in phones:
+        assert e > s
+        assert split_phone(p)[0] in KNOWN_PHONES or p == "sil", p
+    assert phones[-1][2] == "sil"
