@@ -4,7 +4,7 @@ Builds a 10-minute WAV from the real recordings (repeated), runs the export comm
 child process and reports its CPU time (user + system, so thread pools count too) against
 the audio's length, for each format; then a per-stage split measured in-process.
 
-    python benchmarks/bench_export.py [--minutes 10] [--real-dev ../shared/data/real_dev]
+    python benchmarks/bench_export.py [--minutes 10] [--real-dev ../shared/data/real_dev] [--model M.onnx]
 """
 import argparse
 import os
@@ -44,6 +44,7 @@ def main():
     ap.add_argument("--minutes", type=float, default=10)
     ap.add_argument("--real-dev", default=str(HERE.parents[1] / "shared" / "data" / "real_dev"))
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--model", default=None, help="an .onnx model in place of the shipped one")
     ap.add_argument("--memory-minutes", type=float, nargs="*", default=[10, 60],
                     help="also report the export process's peak memory for files this long")
     a = ap.parse_args()
@@ -54,7 +55,7 @@ def main():
         sf.write(wav, audio, 16000, subtype="PCM_16")
         # Start-up (imports, model load) is part of a user's run but not of the per-audio rate.
         base = [sys.executable, "-c", "import live2d_sync.cli as c; import live2d_sync.lipsync, live2d_sync.export;"
-                "from live2d_sync.model import load_model; load_model()"]
+                f"from live2d_sync.model import load_model; load_model({a.model!r})"]
         startup = min(child_cpu(base)[0] for _ in range(a.repeat))
         print(f"audio: {seconds / 60:.1f} min of speech; process start-up (imports + model load): "
               f"{startup:.2f} s CPU\n")
@@ -62,7 +63,8 @@ def main():
         print("|---|---|---|---|---|")
         for fmt in ("json", "frames"):
             out = Path(tmp) / f"out.{fmt}"
-            cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q"]
+            cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q",
+                   *(["--model", a.model] if a.model else [])]
             cpu = min(child_cpu(cmd)[0] for _ in range(a.repeat))
             print(f"| {fmt} | {cpu:.2f} | {seconds / cpu:.0f} | {cpu - startup:.2f} | {seconds / (cpu - startup):.0f} |")
 
@@ -76,7 +78,7 @@ def main():
             code = ("import resource, sys; from live2d_sync.cli import main; main(sys.argv[1:]); "
                     "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
             r = subprocess.run([sys.executable, "-c", code, "export", str(long_wav), "-o", str(Path(tmp) / "l.json"),
-                                "-q"], check=True, capture_output=True, text=True)
+                                "-q", *(["--model", a.model] if a.model else [])], check=True, capture_output=True, text=True)
             print(f"| {minutes:g} min | {int(r.stdout.split()[-1]) / 1024:.0f} MB |")
             long_wav.unlink()
 
@@ -86,7 +88,7 @@ def main():
         from live2d_sync.lipsync import track_file
         from live2d_sync.model import load_model
 
-        m = load_model()
+        m = load_model(a.model)
         t = time.process_time(); x = load_audio(wav); t_dec = time.process_time() - t
         t = time.process_time(); f = compute_features(x, m.info.features); t_feat = time.process_time() - t
         t = time.process_time(); m.run(f[None], m.initial_state()); t_lstm = time.process_time() - t
@@ -95,7 +97,7 @@ def main():
         ls = LipSync(model=m)
         rows = ls._piece_rows(ls._pieces(f))
         t = time.process_time(); _run_rows(m, rows); t_rows = time.process_time() - t
-        t = time.process_time(); tr = track_file(wav); t_all = time.process_time() - t
+        t = time.process_time(); tr = track_file(wav, model=m); t_all = time.process_time() - t
         t = time.process_time(); write_track(tr, Path(tmp) / "o.json", "json"); t_w = time.process_time() - t
         print("\n| stage (in-process CPU s) | decode | features | LSTM, one sequence | LSTM, "
               f"{len(rows)} pieces side by side | whole track_file | write json |")
