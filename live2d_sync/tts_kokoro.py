@@ -56,8 +56,9 @@ VOICES = ("jf_alpha", "jf_gongitsune", "jf_nezumi", "jf_tebukuro", "jm_kumo")
 
 # See the module docstring: measured, not a property of the network's definition.
 AUDIO_LEAD_MS = 50
-# A pre-pause phone's tail is "silent" below this level under the utterance's loudest 10 ms;
-# Kokoro's silence sits near -70 dB and its quietest spoken phones (closures aside) above -35.
+# A pre-pause phone's tail is "silent" below this level under the utterance's loudest 10 ms.
+# In the level traces looked at, Kokoro's pauses sat near -70 dB and its vowels and
+# approximants within 25 dB of the peak; only closures reached -40.
 PAUSE_SILENCE_DB = -40.0
 # A silent tail shorter than this stays with its phone: releases and decays are part of it.
 MIN_TRIM_MS = 30
@@ -212,6 +213,8 @@ def synthesize(text: str, out_wav: str | Path, voice: str = "jf_alpha", rate_pct
         raise KokoroError(f"unknown Kokoro voice {voice!r}; known: {', '.join(sorted(voices))}")
     ipa = " ".join("".join(s) for s in _phonemizer().phonemize("en-us", text))
     units = ipa_units(ipa, vocab)
+    if not units:
+        raise KokoroError(f"Kokoro has nothing to say for {text!r}")
     if len(units) > MAX_SYMBOLS - 2:
         raise KokoroError(f"{len(units)} phoneme symbols: Kokoro reads at most {MAX_SYMBOLS - 2} at once")
     style = voices[voice][len(units) - 1][None, :]   # Kokoro's voice packs are indexed by length

@@ -117,6 +117,9 @@ def test_corpus_build_draws_a_voice_per_sentence(tmp_path):
 
 
 @needs_kokoro
-def test_unknown_voice_is_named():
+def test_unknown_voice_and_empty_text_are_named(tmp_path):
     with pytest.raises(tk.KokoroError, match="unknown Kokoro voice 'nobody'"):
-        tk.synthesize("Hello.", "/tmp/never.wav", "nobody")
+        tk.synthesize("Hello.", tmp_path / "never.wav", "nobody")
+    with pytest.raises(tk.KokoroError, match="nothing to say"):
+        tk.synthesize("", tmp_path / "never.wav")
+    assert not (tmp_path / "never.wav").exists()
