@@ -65,41 +65,42 @@ def read_sentences(path: str | Path) -> list[Sentence]:
     return out
 
 
-def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple]]:
-    """[(engine, voice name, variants)] for every voice that reports exact timings here."""
+def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple, tuple[str, ...]]]:
+    """[(engine, plan name, variants, speakers)] for every voice that reports exact timings here.
+
+    Each sentence is read by one of ``speakers``, drawn per sentence when there are several
+    (espeak's speaker variants of an accent, Kokoro's voices); the plan name seeds the draws.
+    """
     have = tts.available_engines()
     plan = []
+
+    def fixed(engine, names, variants):
+        return [(engine, v, variants, (v,)) for v in names]
+
     if "flite" in engines and have["flite"]:
-        plan += [("flite", v, FLITE_VARIANTS) for v in tts.FLITE_VOICES]
+        plan += fixed("flite", tts.FLITE_VOICES, FLITE_VARIANTS)
     if "festival" in engines and have["festival"]:
         for v in tts.FESTIVAL_VOICES:
             # Festival's HTS voice ignores Duration_Stretch, so it gets one setting.
-            plan.append(("festival", v, ((100, 100),) if v.endswith("hts") else FESTIVAL_DIPHONE_VARIANTS))
+            plan += fixed("festival", [v], ((100, 100),) if v.endswith("hts") else FESTIVAL_DIPHONE_VARIANTS)
     if "festival-foreign" in engines and have["festival-foreign"]:
-        plan += [("festival-foreign", v, FESTIVAL_DIPHONE_VARIANTS) for v in tts.installed_foreign_voices()]
+        plan += fixed("festival-foreign", tts.installed_foreign_voices(), FESTIVAL_DIPHONE_VARIANTS)
     if "espeak" in engines and have["espeak"]:
         from . import tts_espeak
-        plan += [("espeak", v, ESPEAK_VARIANTS) for v in tts_espeak.list_voices() if "+" not in v]
+        plan += [("espeak", v, ESPEAK_VARIANTS, tuple(v + s for s in ESPEAK_SPEAKERS))
+                 for v in tts_espeak.list_voices() if "+" not in v]
     if have["piper"] and ("piper" in engines or "piper-accents" in engines):
         from . import tts_piper
         voices = tts_piper.installed_voices()
         if "piper" in engines:
-            plan += [("piper", v, PIPER_VARIANTS) for v in voices]
+            plan += fixed("piper", voices, PIPER_VARIANTS)
         if "piper-accents" in engines:
-            plan += [("piper-accents", f"{v}+{a}", PIPER_VARIANTS) for v in voices for a in tts_piper.PIPER_ACCENTS]
+            plan += fixed("piper-accents", [f"{v}+{a}" for v in voices for a in tts_piper.PIPER_ACCENTS],
+                          PIPER_VARIANTS)
     if "kokoro" in engines and have["kokoro"]:
-        plan.append(("kokoro", "", KOKORO_VARIANTS))
-    return plan
-
-
-def _speaker(engine: str, name: str, rng: random.Random) -> str:
-    """The voice that reads one sentence for a plan entry (some entries draw it per sentence)."""
-    if engine == "espeak":
-        return name + rng.choice(ESPEAK_SPEAKERS)
-    if engine == "kokoro":
         from . import tts_kokoro
-        return rng.choice(tts_kokoro.VOICES)
-    return name
+        plan.append(("kokoro", "", KOKORO_VARIANTS, tts_kokoro.VOICES))
+    return plan
 
 
 def _seed(*parts: str) -> int:
@@ -191,11 +192,12 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
     dropped_file = out / DROPPED_FILE
     dropped = read_dropped(out)
     jobs_list = []
-    for engine, name, variants in voice_plan(engines):
+    for engine, name, variants, speakers in voice_plan(engines):
         per_voice: dict[tts.Voice, list[Sentence]] = {}
         for s in sentences:
             rng = random.Random(_seed(engine, name, s.id, *([str(seed)] if seed else [])))
-            speaker = _speaker(engine, name, rng)
+            # One speaker draws nothing, so fixed voices keep the settings they always had.
+            speaker = rng.choice(speakers) if len(speakers) > 1 else speakers[0]
             for rate, pitch in rng.sample(variants, min(variants_per_voice, len(variants))):
                 v = tts.Voice(engine, speaker, rate, pitch)
                 if f"{v.id}__{s.id}" not in done and f"{v.id}__{s.id}" not in dropped:

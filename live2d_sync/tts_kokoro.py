@@ -13,15 +13,17 @@ The duration predictor gives each input symbol a whole number of frames; the dec
 text encoding repeated exactly that often, and each frame is 600 samples of audio (24 kHz).
 The packaged graph only returns audio, so the duration tensor (the ``Clip`` after
 ``Round(durations / speed)``) is added to its outputs when it is loaded. Two corrections turn
-the decoder's alignment into what is heard, both measured on 20 prompts of three voices:
+the decoder's alignment into what is heard, both measured:
 
-* the audio leads the alignment by about 50 ms (``AUDIO_LEAD_MS``). Three measures agree: the
-  speech starts about 50 ms before the first phone's frames; the v4 model's frames agree best
-  with the labels moved 50 ms earlier (54 % against 40 % unmoved, in the middle of
-  utterances); and the lip closures of "Mama papa baby..." are 9.6-13.3 dB under their vowels
+* the audio leads the alignment by about 50 ms (``AUDIO_LEAD_MS``). Three measures agree: on
+  12 prompts of one voice the speech starts 10-70 ms (about 50 on average) before the first
+  phone's frames; on 20 prompts of three voices the v4 model's frames agree best with the
+  labels moved 50 ms earlier (54 % against 40 % unmoved, in the middle of utterances); and
+  for all five voices the lip closures of "Mama papa baby..." are 9.6-13.3 dB under their vowels
   with 50 ms, 3.5-8.5 dB with 25 or 75 ms, and louder than their vowels with none;
-* the phone before a pause keeps frames the decoder already made silent (the last vowel of a
-  sentence was often given 0.5 s, most of it silent): the silent tail goes to the pause.
+* the phone before a pause keeps frames the decoder already made silent (on 12 prompts of
+  one voice the last phone ran 0.4-0.6 s past the end of the speech): the silent tail goes
+  to the pause.
 
 The symbols are espeak-ng's IPA with Kokoro's single letters for diphthongs and affricates
 (``eɪ`` -> ``A``, ``tʃ`` -> ``ʧ``, ...), the spelling Kokoro was trained on. Stress marks, word
@@ -62,6 +64,8 @@ AUDIO_LEAD_MS = 50
 PAUSE_SILENCE_DB = -40.0
 # A silent tail shorter than this stays with its phone: releases and decays are part of it.
 MIN_TRIM_MS = 30
+# The level is read per 10 ms: a phone's tail is cut on this grid.
+LEVEL_HOP_MS = 10
 
 # espeak-ng IPA units Kokoro spells as one symbol.
 _KOKORO_UNITS = {"eɪ": "A", "aɪ": "I", "oʊ": "O", "aʊ": "W", "ɔɪ": "Y", "dʒ": "ʤ", "tʃ": "ʧ"}
@@ -171,8 +175,9 @@ def frames_to_tokens(units: list[tuple[str, str]], frames: np.ndarray, n_samples
     return toks
 
 
-def level_db(audio: np.ndarray, hop: int = SAMPLE_RATE // 100) -> np.ndarray:
-    """(n_hops,) RMS level of each 10 ms of ``audio`` in dB under its loudest hop."""
+def level_db(audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> np.ndarray:
+    """(n_hops,) RMS level of each ``LEVEL_HOP_MS`` of ``audio`` in dB under its loudest hop."""
+    hop = sample_rate * LEVEL_HOP_MS // 1000
     n = len(audio) // hop
     if n == 0:
         return np.zeros(0)
@@ -189,15 +194,16 @@ def heard_phones(phones: Phones, audio: np.ndarray, sample_rate: int = SAMPLE_RA
     if not out:
         return []
     out[0][0], out[-1][1] = 0.0, end_s
-    db = level_db(audio, sample_rate // 100)
+    db = level_db(audio, sample_rate)
+    hops_per_s = 1000 / LEVEL_HOP_MS
     for j in range(len(out) - 1):
         a, b, p = out[j]
         if p == "sil" or out[j + 1][2] != "sil" or split_phone(p)[0] in _STOPS:
             continue
-        h0, h1 = int(a * 100), int(np.ceil(b * 100))
-        loud = np.nonzero(db[h0:h1] > PAUSE_SILENCE_DB)[0]
-        # Keep one hop past the last loud one: the level is a 10 ms average.
-        heard_end = (h0 + loud[-1] + 2) / 100 if len(loud) else a + MIN_TRIM_MS / 1000
+        h0 = int(a * hops_per_s)
+        loud = np.nonzero(db[h0:int(np.ceil(b * hops_per_s))] > PAUSE_SILENCE_DB)[0]
+        # Keep one hop past the last loud one: the level is an average over its hop.
+        heard_end = (h0 + loud[-1] + 2) / hops_per_s if len(loud) else a + MIN_TRIM_MS / 1000
         if heard_end < b - MIN_TRIM_MS / 1000:
             out[j][1] = out[j + 1][0] = max(heard_end, a + MIN_TRIM_MS / 1000)
     return [(float(a), float(b), p) for a, b, p in out if b > a]
