@@ -85,6 +85,32 @@ def best_offset(recorded, reference):
     return int(np.argmax(c))
 
 
+def piecewise_correlation(recorded, reference, offset, rate, piece_ms=250, slack_ms=50):
+    """Median over the reference's pieces of their normalised correlation with the recording,
+    each at its best place within ``slack_ms`` of ``offset``.
+
+    A capture block the browser drops or repeats on a loaded machine shifts everything after
+    it by a few milliseconds: one correlation over the whole clip then falls (0.77 in one CI
+    run) though the page sent the clip. Pieces realigned locally still match; audio that is
+    not the clip does not.
+    """
+    piece, slack = rate * piece_ms // 1000, rate * slack_ms // 1000
+    out = []
+    for a in range(0, len(reference) - piece + 1, piece):
+        ref = reference[a:a + piece]
+        if np.linalg.norm(ref) < 1e-3:   # silence between words says nothing
+            continue
+        lo = max(0, offset + a - slack)
+        seg = recorded[lo:offset + a + piece + slack]
+        if len(seg) < piece:
+            out.append(0.0)
+            continue
+        dots = np.correlate(seg, ref, mode="valid")
+        energy = np.sqrt(np.convolve(seg * seg, np.ones(piece), mode="valid"))
+        out.append(float(np.max(dots / (energy * np.linalg.norm(ref) + 1e-9))))
+    return float(np.median(out)) if out else 0.0
+
+
 def test_mic_page_to_obs_page(srv, browser, tmp_path):
     """Speech through the mic page moves the OBS page's mouth, on transparency, matching the offline track."""
     import cv2
@@ -152,8 +178,7 @@ def test_mic_page_to_obs_page(srv, browser, tmp_path):
     ref = x if clip_rate == rate else soxr.resample(x, clip_rate, rate).astype(np.float32)
     rec = recorded.astype(np.float32) / 32768
     off = best_offset(rec, ref)
-    aligned = rec[off:off + len(ref)]
-    corr = float(np.dot(aligned, ref) / (np.linalg.norm(aligned) * np.linalg.norm(ref) + 1e-9))
+    corr = piecewise_correlation(rec, ref, off, rate)
     assert corr > 0.9, f"the page sent the clip (correlation {corr:.2f} at {off / rate:.2f} s)"
     # The clip placed where it plays in the stream, so both tracks share one frame grid.
     placed = np.zeros(len(rec), np.float32)
