@@ -126,13 +126,16 @@ def cmd_train(args) -> int:
         return _fail(f"training needs torch: pip install -e '.[train]' ({e})")
     from .features import FeatureConfig
 
-    cfg = TrainConfig(hidden_size=args.hidden, delay_hops=args.delay_hops, epochs=args.epochs,
-                      steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
+    if args.delay_hops is not None and args.delay_hops < 0:
+        return _fail(f"--delay-hops must be 0 or more, not {args.delay_hops}")
+    cfg = TrainConfig(hidden_size=args.hidden, delay_hops=2 if args.delay_hops is None else args.delay_hops,
+                      epochs=args.epochs, steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
-    train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init)
+    train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
+          retarget_delay=args.delay_hops is not None)
     return 0
 
 
@@ -270,7 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", required=True, help="ONNX file to write")
     t.add_argument("--name", default=None)
     t.add_argument("--hidden", type=int, default=200)
-    t.add_argument("--delay-hops", type=int, default=2)
+    t.add_argument("--delay-hops", type=int, default=None,
+                   help="hops (10 ms) the model's output lags its input (default 2; with --init, the "
+                        "start's own unless given: then the fine-tune moves the model to this delay)")
     t.add_argument("--epochs", type=int, default=12)
     t.add_argument("--steps", type=int, default=300, help="steps per epoch")
     t.add_argument("--batch", type=int, default=24)

@@ -395,7 +395,8 @@ def state_from_onnx(path, cfg: TrainConfig, member: int | None = None) -> dict:
     m = _load_onnx(path)
     arch = onnx_architecture(m, member)
     for k, v in arch.items():
-        if getattr(cfg, k) != v:
+        # The delay is not in the weights: a fine-tune may move it (train's retarget_delay).
+        if k != "delay_hops" and getattr(cfg, k) != v:
             raise ValueError(f"{path} has {k}={v!r} but training asks for {getattr(cfg, k)!r}")
     if cfg.num_layers != 1:
         raise ValueError("fine-tuning from ONNX supports one-layer models")
@@ -512,12 +513,14 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
 
 def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = TrainConfig(),
           name: str | None = None, log=print, checkpoint: str | Path | None = None,
-          init: str | Path | None = None) -> dict:
+          init: str | Path | None = None, retarget_delay: bool = False) -> dict:
     """Train on the corpus folders and write the ONNX model to ``out``; returns a report.
 
     ``checkpoint``: where to save the torch weights after each epoch; ``init``: a checkpoint or
     an ONNX model to start from (fine-tuning: same architecture, its normalisation statistics
-    are kept).
+    are kept). ``retarget_delay``: fine-tune an ONNX model to ``cfg.delay_hops`` instead of its
+    own delay (the weights carry over; the labels move, and the model learns to wait longer or
+    shorter).
     """
     import torch
 
@@ -529,6 +532,9 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     if init_proto is not None:
         # Fine-tuning keeps the model's architecture and features, whatever cfg said.
         arch = onnx_architecture(init_proto)
+        if retarget_delay and arch["delay_hops"] != cfg.delay_hops:
+            log(f"fine-tuning {init} from delay {arch['delay_hops']} to {cfg.delay_hops} hops")
+            arch["delay_hops"] = cfg.delay_hops
         changed = {k: v for k, v in arch.items() if getattr(cfg, k) != v}
         if changed:
             log(f"fine-tuning {init}: using its " + ", ".join(sorted(changed)))

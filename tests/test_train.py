@@ -1,5 +1,6 @@
 """The training path end to end on a tiny corpus rendered here: corpus -> train -> ONNX -> engine."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -174,6 +175,23 @@ def test_fine_tune_with_phone_head_and_mean_normalisation(tiny_corpus, tmp_path)
     m = VisemeModel(again)
     assert m.info.hidden_size == 16 and m.info.features == feats
     assert report["init"] == str(first)
+
+
+def test_fine_tune_can_move_the_delay(tiny_corpus, tmp_path):
+    """A fine-tune asked for another delay keeps the start's weights' shape and reports the new delay."""
+    cfg = TrainConfig(hidden_size=12, delay_hops=2, epochs=1, steps_per_epoch=1, batch_size=2, seq_hops=200,
+                      workers=0, threads=1, val_sentences=0.5)
+    start = tmp_path / "start.onnx"
+    train([tiny_corpus], start, cfg, log=lambda *_: None)
+    logs = []
+    moved, kept = tmp_path / "moved.onnx", tmp_path / "kept.onnx"
+    train([tiny_corpus], moved, replace(cfg, delay_hops=4), init=start, retarget_delay=True, log=logs.append)
+    train([tiny_corpus], kept, replace(cfg, delay_hops=4), init=start, log=lambda *_: None)
+    assert VisemeModel(moved).info.delay_hops == 4 and VisemeModel(moved).info.hidden_size == 12
+    assert VisemeModel(kept).info.delay_hops == 2
+    assert any("from delay 2 to 4 hops" in str(line) for line in logs)
+    # The engine follows the model's delay: 20 ms more lookahead.
+    assert LipSync(model=moved).lookahead_ms == LipSync(model=start).lookahead_ms + 20
 
 
 @pytest.fixture(scope="module")
