@@ -93,3 +93,11 @@ def test_combining_models_needs_two(tmp_path):
     for cmd in ("average", "ensemble"):
         r = run(cmd, shipped_model_path(), "-o", tmp_path / "x.onnx")
         assert r.returncode != 0 and "at least two" in r.stderr
+
+
+def test_train_refuses_a_negative_delay(tmp_path):
+    """`train --delay-hops -1` names the flag and stops before reading any corpus."""
+    pytest.importorskip("torch", reason="training needs the 'train' extra")
+    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--delay-hops", "-1")
+    assert r.returncode != 0 and "--delay-hops" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x.onnx").exists()
