@@ -48,6 +48,7 @@ def main():
     ap.add_argument("--memory-minutes", type=float, nargs="*", default=[10, 60],
                     help="also report the export process's peak memory for files this long")
     a = ap.parse_args()
+    model_args = ["--model", a.model] if a.model else []
     audio = speech(Path(a.real_dev), a.minutes)
     seconds = len(audio) / 16000
     with tempfile.TemporaryDirectory() as tmp:
@@ -64,7 +65,7 @@ def main():
         for fmt in ("json", "frames"):
             out = Path(tmp) / f"out.{fmt}"
             cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q",
-                   *(["--model", a.model] if a.model else [])]
+                   *model_args]
             cpu = min(child_cpu(cmd)[0] for _ in range(a.repeat))
             print(f"| {fmt} | {cpu:.2f} | {seconds / cpu:.0f} | {cpu - startup:.2f} | {seconds / (cpu - startup):.0f} |")
 
@@ -78,7 +79,7 @@ def main():
             code = ("import resource, sys; from live2d_sync.cli import main; main(sys.argv[1:]); "
                     "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
             r = subprocess.run([sys.executable, "-c", code, "export", str(long_wav), "-o", str(Path(tmp) / "l.json"),
-                                "-q", *(["--model", a.model] if a.model else [])], check=True, capture_output=True, text=True)
+                                "-q", *model_args], check=True, capture_output=True, text=True)
             print(f"| {minutes:g} min | {int(r.stdout.split()[-1]) / 1024:.0f} MB |")
             long_wav.unlink()
 

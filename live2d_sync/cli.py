@@ -128,7 +128,7 @@ def cmd_train(args) -> int:
 
     if args.delay_hops is not None and args.delay_hops < 0:
         return _fail(f"--delay-hops must be 0 or more, not {args.delay_hops}")
-    cfg = TrainConfig(hidden_size=args.hidden, delay_hops=2 if args.delay_hops is None else args.delay_hops,
+    cfg = TrainConfig(hidden_size=args.hidden, delay_hops=TrainConfig.delay_hops if args.delay_hops is None else args.delay_hops,
                       epochs=args.epochs, steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,

@@ -371,7 +371,7 @@ def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = N
 
 def onnx_architecture(path, member: int | None = None) -> dict:
     """The settings of a live2d-sync ONNX model (a path or a loaded ModelProto) that
-    fine-tuning must keep (size, delay, features).
+    fine-tuning keeps (size, delay, features; the delay unless train's ``retarget_delay``).
 
     ``member``: of that member of an ensemble (ensembles are fine-tuned member by member).
     """
@@ -389,15 +389,20 @@ def onnx_architecture(path, member: int | None = None) -> dict:
                 delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
 
 
+# The settings of onnx_architecture that decide the weights' shapes and meaning.
+_WEIGHT_SETTINGS = ("hidden_size", "num_layers", "features")
+
+
 def state_from_onnx(path, cfg: TrainConfig, member: int | None = None) -> dict:
     """Torch weights of a live2d-sync ONNX model (a path or a loaded ModelProto; or of one
     member of an ensemble), to fine-tune it; the shipped model's members included."""
     m = _load_onnx(path)
     arch = onnx_architecture(m, member)
-    for k, v in arch.items():
-        # The delay is not in the weights: a fine-tune may move it (train's retarget_delay).
-        if k != "delay_hops" and getattr(cfg, k) != v:
-            raise ValueError(f"{path} has {k}={v!r} but training asks for {getattr(cfg, k)!r}")
+    # The delay is not in the weights, so it is not compared: a fine-tune may move it
+    # (train's retarget_delay).
+    for k in _WEIGHT_SETTINGS:
+        if getattr(cfg, k) != arch[k]:
+            raise ValueError(f"{path} has {k}={arch[k]!r} but training asks for {getattr(cfg, k)!r}")
     if cfg.num_layers != 1:
         raise ValueError("fine-tuning from ONNX supports one-layer models")
     w = _weights_by_role(m, member=member)

@@ -232,9 +232,9 @@ def synthesize(text: str, out_wav: str | Path, voice: str = "jf_alpha", rate_pct
     phones = tts_piper.tokens_to_phones(frames_to_tokens(units, np.ravel(frames), len(audio)), SAMPLE_RATE)
     if all(p == "sil" for _, _, p in phones):
         raise KokoroError(f"Kokoro has nothing to say for {text!r}")
-    phones = heard_phones(phones, audio)
     peak = float(np.max(np.abs(audio))) if len(audio) else 0.0
     if peak <= 0:
         raise KokoroError(f"Kokoro made silence for {text!r}")
+    phones = heard_phones(phones, audio)
     sf.write(str(out_wav), audio * (0.7 / peak), SAMPLE_RATE, subtype="PCM_16")  # leave headroom
     return phones

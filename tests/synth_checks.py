@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
+from live2d_sync import corpus, tts
 from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
 VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
@@ -44,3 +45,17 @@ def assert_covers_the_file(phones, wav) -> None:
         assert e > s
         assert split_phone(p)[0] in KNOWN_PHONES or p == "sil", p
     assert phones[-1][2] == "sil"
+
+
+def build_engine_corpus(tmp_path, engine: str, sentences: str, variants: int) -> list[dict]:
+    """The rows of a corpus of ``sentences`` (``id<TAB>text`` lines) rendered by ``engine``
+    alone, checked to be that engine's, at the corpus's rate, with the engine listed."""
+    text = tmp_path / "t.txt"
+    text.write_text(sentences)
+    rows = corpus.build_corpus(text, tmp_path / "c", engines=(engine,), variants_per_voice=variants,
+                               jobs=1, progress=False)
+    assert {r["engine"] for r in rows} == {engine}
+    for r in rows:
+        assert sf.info(str(tmp_path / "c" / f"{r['id']}.wav")).samplerate == corpus.CORPUS_SAMPLE_RATE
+    assert tts.available_engines()[engine]
+    return rows

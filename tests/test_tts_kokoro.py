@@ -5,10 +5,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import corpus, tts
 from live2d_sync import tts_kokoro as tk
 
-from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, closure_margins
+from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, build_engine_corpus, closure_margins
 
 # Kokoro renders the same audio for the same input. On this sentence, the closures' mean margin
 # under their vowels was 9.6-13.3 dB for the five voices with the 50 ms lead correction, 3.5-8.5
@@ -105,15 +104,10 @@ def test_rate_changes_the_length_not_the_phones_and_renders_repeat(tmp_path):
 
 @needs_kokoro
 def test_corpus_build_draws_a_voice_per_sentence(tmp_path):
-    text = tmp_path / "t.txt"
-    text.write_text("s1\tBob bought a map.\ns2\tThe dog ate my homework.\ns3\tWe were away.\n")
-    rows = corpus.build_corpus(text, tmp_path / "c", engines=("kokoro",), variants_per_voice=1,
-                               jobs=1, progress=False)
-    assert len(rows) == 3 and {r["engine"] for r in rows} == {"kokoro"}
+    rows = build_engine_corpus(
+        tmp_path, "kokoro", "s1\tBob bought a map.\ns2\tThe dog ate my homework.\ns3\tWe were away.\n", 1)
+    assert len(rows) == 3
     assert {r["voice"] for r in rows} <= set(tk.VOICES)
-    for r in rows:
-        assert sf.info(str(tmp_path / "c" / f"{r['id']}.wav")).samplerate == corpus.CORPUS_SAMPLE_RATE
-    assert tts.available_engines()["kokoro"]
 
 
 @needs_kokoro

@@ -5,12 +5,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import corpus, tts
 from live2d_sync import tts_piper as tp
 from live2d_sync.visemes import KNOWN_PHONES, split_phone
 
-from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, closure_margins
-
+from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, build_engine_corpus, closure_margins
 
 
 def _base(p):
@@ -89,15 +87,8 @@ def test_rate_and_seed(tmp_path):
 
 @needs_piper
 def test_corpus_build_with_piper(tmp_path):
-    text = tmp_path / "t.txt"
-    text.write_text("s1\tBob bought a map.\ns2\tThe dog ate my homework.\n")
-    rows = corpus.build_corpus(text, tmp_path / "c", engines=("piper",), variants_per_voice=2,
-                               jobs=1, progress=False)
-    assert len(rows) == 4 and {r["engine"] for r in rows} == {"piper"}
-    for r in rows:
-        info = sf.info(str(tmp_path / "c" / f"{r['id']}.wav"))
-        assert info.samplerate == corpus.CORPUS_SAMPLE_RATE
-    assert tts.available_engines()["piper"]
+    rows = build_engine_corpus(tmp_path, "piper", "s1\tBob bought a map.\ns2\tThe dog ate my homework.\n", 2)
+    assert len(rows) == 4
 
 
 @needs_piper
