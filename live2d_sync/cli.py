@@ -134,8 +134,11 @@ def cmd_train(args) -> int:
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
-    train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
-          retarget_delay=args.delay_hops is not None)
+    try:
+        train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
+              retarget_delay=args.delay_hops is not None)
+    except (ValueError, FileNotFoundError) as e:
+        return _fail(str(e))
     return 0
 
 
@@ -295,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of sequences with vocal tract length perturbation (formants scaled "
                         "0.88-1.12); 0 = off")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")
-    t.add_argument("--init", help="start from this checkpoint or .onnx model (fine-tuning; 'shipped' for the shipped model)")
+    t.add_argument("--init", help="start from this checkpoint or .onnx model (fine-tuning keeps its size and features; "
+                        "'shipped' for the shipped model)")
     t.set_defaults(func=cmd_train)
 
     c = sub.add_parser("corpus", help="training corpora")

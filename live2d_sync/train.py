@@ -389,6 +389,28 @@ def onnx_architecture(path, member: int | None = None) -> dict:
                 delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
 
 
+def _load_checkpoint(path) -> dict:
+    """A checkpoint written by ``train(checkpoint=...)``, or a clear error naming the file."""
+    try:
+        ck = torch.load(str(path), map_location="cpu")
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such checkpoint or model") from None
+    except Exception:  # torch raises pickle, zip and runtime errors for a file that is not one
+        raise ValueError(f"{path} is not a live2d-sync checkpoint or .onnx model") from None
+    if not isinstance(ck, dict) or "state" not in ck:
+        raise ValueError(f"{path} is not a live2d-sync checkpoint (no weights in it)")
+    return ck
+
+
+def _checkpoint_architecture(ck: dict, path) -> dict:
+    """onnx_architecture's settings, from the training config a checkpoint was saved with."""
+    c = ck.get("cfg")
+    if not c:
+        raise ValueError(f"{path} is not a live2d-sync checkpoint (no training settings in it)")
+    return dict(hidden_size=int(c["hidden_size"]), num_layers=int(c["num_layers"]),
+                delay_hops=int(c["delay_hops"]), features=FeatureConfig.from_json(json.dumps(c["features"])))
+
+
 # The settings of onnx_architecture that decide the weights' shapes and meaning.
 _WEIGHT_SETTINGS = ("hidden_size", "num_layers", "features")
 
@@ -534,9 +556,10 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         from .model import shipped_model_path
         init = shipped_model_path()
     init_proto = _load_onnx(init) if init and str(init).endswith(".onnx") else None
-    if init_proto is not None:
+    init_ck = _load_checkpoint(init) if init and init_proto is None else None
+    if init_proto is not None or init_ck is not None:
         # Fine-tuning keeps the model's architecture and features, whatever cfg said.
-        arch = onnx_architecture(init_proto)
+        arch = onnx_architecture(init_proto) if init_proto is not None else _checkpoint_architecture(init_ck, init)
         if retarget_delay and arch["delay_hops"] != cfg.delay_hops:
             log(f"fine-tuning {init} from delay {arch['delay_hops']} to {cfg.delay_hops} hops")
             arch["delay_hops"] = cfg.delay_hops
@@ -579,10 +602,9 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         missing = model.load_state_dict(state_from_onnx(init_proto, cfg), strict=False).missing_keys
         assert all(k.startswith("aux.") for k in missing), missing
         previous = json.loads(_meta_of(init_proto).get("training", "{}")) or None
-    elif init:
-        ck = torch.load(str(init), map_location="cpu")
-        model.load_state_dict(ck["state"], strict=cfg.aux_phone_weight == 0)
-        previous = ck.get("report")
+    elif init_ck is not None:
+        model.load_state_dict(init_ck["state"], strict=cfg.aux_phone_weight == 0)
+        previous = init_ck.get("report")
         log(f"initialised from {init}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total_steps = cfg.epochs * cfg.steps_per_epoch

@@ -101,3 +101,12 @@ def test_train_refuses_a_negative_delay(tmp_path):
     r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--delay-hops", "-1")
     assert r.returncode != 0 and "--delay-hops" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_train_names_a_missing_corpus_or_start(tmp_path):
+    """`train` on a folder that is not a corpus, or from a start that does not exist, says which, with no traceback."""
+    pytest.importorskip("torch", reason="training needs the 'train' extra")
+    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx")
+    assert r.returncode == 2 and "no-corpus" in r.stderr and "Traceback" not in r.stderr
+    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--init", tmp_path / "gone.pt")
+    assert r.returncode == 2 and "gone.pt" in r.stderr and "Traceback" not in r.stderr

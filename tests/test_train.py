@@ -270,3 +270,25 @@ def test_vocal_tract_perturbation_changes_features_not_labels(tiny_corpus):
     assert np.array_equal(made[0.0][1], made[1.0][1])
     assert made[0.0][0].shape == made[1.0][0].shape
     assert not np.allclose(made[0.0][0][:, :13], made[1.0][0][:, :13])
+
+
+def test_fine_tune_from_a_checkpoint_keeps_its_settings(tiny_corpus, tmp_path):
+    """A torch checkpoint, like an ONNX start, brings its own size and delay; a bad one is named."""
+    cfg = TrainConfig(hidden_size=12, delay_hops=3, epochs=1, steps_per_epoch=1, batch_size=2, seq_hops=200,
+                      workers=0, threads=1, val_sentences=0.5)
+    ck = tmp_path / "start.pt"
+    train([tiny_corpus], tmp_path / "start.onnx", cfg, checkpoint=ck, log=lambda *_: None)
+    logs = []
+    again = tmp_path / "again.onnx"
+    train([tiny_corpus], again, TrainConfig(hidden_size=99, epochs=1, steps_per_epoch=1, batch_size=2, seq_hops=200,
+                                            workers=0, threads=1, val_sentences=0.5), init=ck, log=logs.append)
+    info = VisemeModel(again).info
+    assert info.hidden_size == 12 and info.delay_hops == 3
+    assert any("using its delay_hops, hidden_size" in str(line) for line in logs)
+    moved = tmp_path / "moved.onnx"
+    train([tiny_corpus], moved, replace(cfg, delay_hops=5), init=ck, retarget_delay=True, log=lambda *_: None)
+    assert VisemeModel(moved).info.delay_hops == 5
+    bad = tmp_path / "notes.pt"
+    bad.write_text("not weights")
+    with pytest.raises(ValueError, match="notes.pt is not a live2d-sync checkpoint"):
+        train([tiny_corpus], tmp_path / "x.onnx", cfg, init=bad, log=lambda *_: None)
