@@ -132,7 +132,7 @@ def cmd_train(args) -> int:
                       epochs=args.epochs, steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
-                      aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob,
+                      aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob, mel_gap_prob=args.mel_gap_prob,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     try:
         train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
@@ -297,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--vtlp-prob", type=float, default=0.7,
                    help="share of sequences with vocal tract length perturbation (formants scaled "
                         "0.88-1.12); 0 = off")
+    t.add_argument("--mel-gap-prob", type=float, default=0.0,
+                   help="share of sequences with a run of up to 8 mel bands smoothed over "
+                        "(frequency masking); 0 = off")
     t.add_argument("--checkpoint", help="save torch weights here after every epoch")
     t.add_argument("--init", help="start from this checkpoint or .onnx model (fine-tuning keeps its size and features; "
                         "'shipped' for the shipped model)")

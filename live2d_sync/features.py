@@ -179,8 +179,11 @@ class FeatureStream:
     the stream, zero-padding the last window and repeating the last frame for the deltas.
     """
 
-    def __init__(self, cfg: FeatureConfig = FeatureConfig(), vtlp_alpha: float = 1.0):
+    def __init__(self, cfg: FeatureConfig = FeatureConfig(), vtlp_alpha: float = 1.0,
+                 mel_gap: tuple[int, int] | None = None):
         self.cfg = cfg
+        # Training augmentation only (see :func:`fill_mel_gap`); inference never masks.
+        self._gap = mel_gap if mel_gap and mel_gap[1] > mel_gap[0] else None
         self._window = np.hamming(cfg.win).astype(np.float64)
         self._mel = mel_filterbank(cfg, vtlp_alpha).T.copy()
         self._dct = dct_matrix(cfg.n_mfcc, cfg.n_mels)
@@ -236,6 +239,8 @@ class FeatureStream:
         mel = s.mel[:rows]
         np.matmul(power, self._mel, out=mel)
         np.log(np.maximum(mel, POWER_FLOOR, out=mel), out=mel)
+        if self._gap:
+            fill_mel_gap(mel[:n], *self._gap)
         mel[n:] = 0.0
         mfcc = s.mfcc[:rows]
         np.matmul(mel, self._dct, out=mfcc)
@@ -363,13 +368,34 @@ class FeatureStream:
         return out
 
 
+def fill_mel_gap(log_mel: np.ndarray, lo: int, hi: int) -> None:
+    """In place: bands ``lo..hi-1`` of (n, n_mels) log-mel rows become a straight line between
+    their neighbours (the edge band's value at either end).
+
+    A frequency mask for training (SpecAugment's, filled smoothly rather than with a constant,
+    so no artificial edge enters the cepstrum): the model may not rely on the detail of any one
+    band, as a synthetic voice's spectrum invites and a real voice or microphone does not honour.
+    """
+    n_mels = log_mel.shape[1]
+    lo, hi = max(0, lo), min(n_mels, hi)
+    if hi <= lo:
+        return
+    left = log_mel[:, lo - 1] if lo > 0 else log_mel[:, hi] if hi < n_mels else None
+    right = log_mel[:, hi] if hi < n_mels else left
+    if left is None:  # every band masked: nothing to interpolate from
+        return
+    w = (np.arange(lo, hi) - (lo - 1)) / (hi - (lo - 1))
+    log_mel[:, lo:hi] = left[:, None] * (1 - w) + right[:, None] * w
+
+
 def compute_features(audio: np.ndarray, cfg: FeatureConfig = FeatureConfig(),
-                     vtlp_alpha: float = 1.0) -> np.ndarray:
+                     vtlp_alpha: float = 1.0, mel_gap: tuple[int, int] | None = None) -> np.ndarray:
     """(n,) float32 samples at ``cfg.sample_rate`` -> (ceil(n / hop), 28) float32 features.
 
-    ``vtlp_alpha``: training augmentation only (see :func:`mel_filterbank`); inference is 1.
+    ``vtlp_alpha`` and ``mel_gap``: training augmentation only (see :func:`mel_filterbank` and
+    :func:`fill_mel_gap`); inference uses neither.
     """
-    fs = FeatureStream(cfg, vtlp_alpha)
+    fs = FeatureStream(cfg, vtlp_alpha, mel_gap)
     a = fs.push(audio)
     b = fs.flush()
     return np.concatenate([a, b]) if len(a) else b

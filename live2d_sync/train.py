@@ -54,6 +54,10 @@ class TrainConfig:
     # real speakers vary them apart, and a dozen synthetic voices span few vocal tracts.
     vtlp_prob: float = 0.7
     vtlp_range: tuple[float, float] = (0.88, 1.12)
+    # Frequency masking: share of sequences with a run of up to mel_gap_max_bands mel bands
+    # smoothed over (features.fill_mel_gap), so no one band's detail decides a shape.
+    mel_gap_prob: float = 0.0
+    mel_gap_max_bands: int = 8
     stream_start_prob: float = 0.25
     label_jitter_ms: float = 0.0
     # Weight of an auxiliary loss on the phone itself (a training-only head, not exported):
@@ -139,7 +143,12 @@ class _Examples:
         else:
             audio = aug.gain_db(audio, rng.uniform(-20, 3))
         alpha = float(rng.uniform(*cfg.vtlp_range)) if rng.random() < cfg.vtlp_prob else 1.0
-        feats = compute_features(audio, fc, alpha)
+        gap = None
+        if rng.random() < cfg.mel_gap_prob:
+            width = int(rng.integers(1, cfg.mel_gap_max_bands + 1))
+            lo = int(rng.integers(0, fc.n_mels - width + 1))
+            gap = (lo, lo + width)
+        feats = compute_features(audio, fc, alpha, gap)
         labels = _labels(segs, len(feats), fc, factor, cfg.label_jitter_ms, rng)
         # Phone targets only feed the auxiliary head; without it they are all "ignore".
         phone = (_phone_labels(segs, len(feats), fc, factor) if cfg.aux_phone_weight > 0

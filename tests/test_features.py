@@ -3,8 +3,8 @@ from hypothesis import given, settings, strategies as st
 
 import pytest
 
-from live2d_sync.features import (FeatureConfig, FeatureStream, compute_features, hop_centres_ms,
-                                  mel_filterbank, vtlp_hz)
+from live2d_sync.features import (FeatureConfig, FeatureStream, compute_features, fill_mel_gap,
+                                  hop_centres_ms, mel_filterbank, vtlp_hz)
 
 
 def _stream(audio, sizes, cfg=FeatureConfig()):
@@ -89,6 +89,25 @@ def test_vocal_tract_warp_keeps_the_band_and_raises_formants():
     assert band[0.88] < band[1.0] < band[1.12]
     assert np.array_equal(compute_features(tone, cfg, vtlp_alpha=1.0), compute_features(tone, cfg))
     assert not np.allclose(compute_features(tone, cfg, vtlp_alpha=1.1), compute_features(tone, cfg))
+
+
+def test_mel_gap_smooths_over_the_masked_bands_only(speech_16k):
+    """The training-only frequency mask draws a line across its bands, keeps the others, and
+    leaves inference (no gap) untouched; a gap at an edge copies the band beside it."""
+    rows = np.array([[0.0, 1.0, 9.0, 4.0, 3.0, 5.0]])
+    fill_mel_gap(rows, 1, 4)
+    np.testing.assert_allclose(rows, [[0.0, 0.75, 1.5, 2.25, 3.0, 5.0]])
+    edge = np.array([[7.0, 1.0, 2.0]])
+    fill_mel_gap(edge, 0, 2)
+    np.testing.assert_allclose(edge, [[2.0, 2.0, 2.0]])
+    x = speech_16k[:16000]
+    plain = compute_features(x)
+    assert np.array_equal(compute_features(x, mel_gap=None), plain)
+    gapped = compute_features(x, mel_gap=(10, 18))
+    assert gapped.shape == plain.shape and not np.allclose(gapped, plain)
+    # Log-energy is computed from the samples, not the mel bands: the mask leaves it alone.
+    from live2d_sync.features import LOG_ENERGY_INDEX
+    np.testing.assert_array_equal(gapped[:, LOG_ENERGY_INDEX], plain[:, LOG_ENERGY_INDEX])
 
 
 def _plain_features(audio, cfg=FeatureConfig()):
