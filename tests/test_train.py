@@ -292,3 +292,18 @@ def test_fine_tune_from_a_checkpoint_keeps_its_settings(tiny_corpus, tmp_path):
     bad.write_text("not weights")
     with pytest.raises(ValueError, match="notes.pt is not a live2d-sync checkpoint"):
         train([tiny_corpus], tmp_path / "x.onnx", cfg, init=bad, log=lambda *_: None)
+
+
+def test_frequency_masking_changes_the_spectrum_not_the_labels(tiny_corpus):
+    """With --mel-gap-prob the training features lose a band's detail; labels and energy stay."""
+    from live2d_sync.features import LOG_ENERGY_INDEX
+    from live2d_sync.train import _Examples
+
+    corpora = [(tiny_corpus, r["id"]) for r in read_manifest(tiny_corpus)]
+    # Sequences longer than any example: padded, never cut, so both runs draw the same audio.
+    cfg = TrainConfig(seq_hops=8000, vtlp_prob=0.0, augment_prob=0.0)
+    plain = _Examples(corpora, cfg).make(np.random.default_rng(5))
+    masked = _Examples(corpora, replace(cfg, mel_gap_prob=1.0)).make(np.random.default_rng(5))
+    np.testing.assert_array_equal(plain[1], masked[1])
+    np.testing.assert_array_equal(plain[0][:, LOG_ENERGY_INDEX], masked[0][:, LOG_ENERGY_INDEX])
+    assert not np.allclose(plain[0], masked[0])
