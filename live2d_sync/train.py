@@ -256,7 +256,14 @@ def _load_onnx(model):
     """A path or an already loaded ModelProto -> ModelProto (so callers load a file once)."""
     import onnx
 
-    return model if isinstance(model, onnx.ModelProto) else onnx.load(str(model))
+    if isinstance(model, onnx.ModelProto):
+        return model
+    if not Path(model).is_file():
+        raise ValueError(f"{model}: no such model")
+    try:
+        return onnx.load(str(model))
+    except Exception:  # protobuf's DecodeError and friends for a file that is not a model
+        raise ValueError(f"{model} is not an ONNX model") from None
 
 
 def _meta_of(model) -> dict[str, str]:
@@ -612,7 +619,9 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         assert all(k.startswith("aux.") for k in missing), missing
         previous = json.loads(_meta_of(init_proto).get("training", "{}")) or None
     elif init_ck is not None:
-        model.load_state_dict(init_ck["state"], strict=cfg.aux_phone_weight == 0)
+        # A phone head, trained or not, may be on either side: only it may be missing or extra.
+        keys = model.load_state_dict(init_ck["state"], strict=False)
+        assert all(k.startswith("aux.") for k in keys.missing_keys + keys.unexpected_keys), keys
         previous = init_ck.get("report")
         log(f"initialised from {init}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -110,3 +110,6 @@ def test_train_names_a_missing_corpus_or_start(tmp_path):
     assert r.returncode == 2 and "no-corpus" in r.stderr and "Traceback" not in r.stderr
     r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--init", tmp_path / "gone.pt")
     assert r.returncode == 2 and "gone.pt" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "notes.onnx").write_text("not a model")
+    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--init", tmp_path / "notes.onnx")
+    assert r.returncode == 2 and "notes.onnx is not an ONNX model" in r.stderr and "Traceback" not in r.stderr

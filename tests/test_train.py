@@ -273,9 +273,10 @@ def test_vocal_tract_perturbation_changes_features_not_labels(tiny_corpus):
 
 
 def test_fine_tune_from_a_checkpoint_keeps_its_settings(tiny_corpus, tmp_path):
-    """A torch checkpoint, like an ONNX start, brings its own size and delay; a bad one is named."""
+    """A torch checkpoint, like an ONNX start, brings its own size and delay (its phone head is
+    dropped when the fine-tune has none); a bad one is named."""
     cfg = TrainConfig(hidden_size=12, delay_hops=3, epochs=1, steps_per_epoch=1, batch_size=2, seq_hops=200,
-                      workers=0, threads=1, val_sentences=0.5)
+                      workers=0, threads=1, val_sentences=0.5, aux_phone_weight=0.5)
     ck = tmp_path / "start.pt"
     train([tiny_corpus], tmp_path / "start.onnx", cfg, checkpoint=ck, log=lambda *_: None)
     logs = []
