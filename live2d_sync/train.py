@@ -144,7 +144,8 @@ class _Examples:
             audio = aug.gain_db(audio, rng.uniform(-20, 3))
         alpha = float(rng.uniform(*cfg.vtlp_range)) if rng.random() < cfg.vtlp_prob else 1.0
         gap = None
-        if rng.random() < cfg.mel_gap_prob:
+        # No draw when off, so runs without masking draw the same augmentations as before it.
+        if cfg.mel_gap_prob > 0 and rng.random() < cfg.mel_gap_prob:
             width = int(rng.integers(1, cfg.mel_gap_max_bands + 1))
             lo = int(rng.integers(0, fc.n_mels - width + 1))
             gap = (lo, lo + width)
