@@ -183,7 +183,7 @@ class FeatureStream:
                  mel_gap: tuple[int, int] | None = None):
         self.cfg = cfg
         # Training augmentation only (see :func:`fill_mel_gap`); inference never masks.
-        self._gap = mel_gap if mel_gap and mel_gap[1] > mel_gap[0] else None
+        self._gap = mel_gap
         self._window = np.hamming(cfg.win).astype(np.float64)
         self._mel = mel_filterbank(cfg, vtlp_alpha).T.copy()
         self._dct = dct_matrix(cfg.n_mfcc, cfg.n_mels)
@@ -378,12 +378,10 @@ def fill_mel_gap(log_mel: np.ndarray, lo: int, hi: int) -> None:
     """
     n_mels = log_mel.shape[1]
     lo, hi = max(0, lo), min(n_mels, hi)
-    if hi <= lo:
+    if hi <= lo or (lo == 0 and hi == n_mels):  # nothing masked, or nothing to draw from
         return
-    left = log_mel[:, lo - 1] if lo > 0 else log_mel[:, hi] if hi < n_mels else None
+    left = log_mel[:, lo - 1] if lo > 0 else log_mel[:, hi]
     right = log_mel[:, hi] if hi < n_mels else left
-    if left is None:  # every band masked: nothing to interpolate from
-        return
     w = (np.arange(lo, hi) - (lo - 1)) / (hi - (lo - 1))
     log_mel[:, lo:hi] = left[:, None] * (1 - w) + right[:, None] * w
 

@@ -401,9 +401,14 @@ def onnx_architecture(path, member: int | None = None) -> dict:
                          f"and fine-tune or average those")
     if member is not None and not 0 <= member < max(1, len(members)):
         raise ValueError(f"{path} has no member {member}")
-    hidden = members[member] if member is not None and members else int(meta["hidden_size"])
-    return dict(hidden_size=hidden, num_layers=int(meta["num_layers"]),
-                delay_hops=int(meta["delay_hops"]), features=FeatureConfig.from_json(meta["features"]))
+    hidden = members[member] if member is not None and members else meta["hidden_size"]
+    return _architecture(hidden, meta["num_layers"], meta["delay_hops"], meta["features"])
+
+
+def _architecture(hidden_size, num_layers, delay_hops, features_json: str) -> dict:
+    """The settings fine-tuning keeps, in one shape whether read from ONNX metadata or a checkpoint."""
+    return dict(hidden_size=int(hidden_size), num_layers=int(num_layers), delay_hops=int(delay_hops),
+                features=FeatureConfig.from_json(features_json))
 
 
 def _load_checkpoint(path) -> dict:
@@ -424,8 +429,7 @@ def _checkpoint_architecture(ck: dict, path) -> dict:
     c = ck.get("cfg")
     if not c:
         raise ValueError(f"{path} is not a live2d-sync checkpoint (no training settings in it)")
-    return dict(hidden_size=int(c["hidden_size"]), num_layers=int(c["num_layers"]),
-                delay_hops=int(c["delay_hops"]), features=FeatureConfig.from_json(json.dumps(c["features"])))
+    return _architecture(c["hidden_size"], c["num_layers"], c["delay_hops"], json.dumps(c["features"]))
 
 
 # The settings of onnx_architecture that decide the weights' shapes and meaning.
