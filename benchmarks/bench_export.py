@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import soundfile as sf
+from machine import describe, lstm_flops_per_hop
 
 HERE = Path(__file__).resolve().parent
 
@@ -58,6 +59,7 @@ def main():
         base = [sys.executable, "-c", "import live2d_sync.cli as c; import live2d_sync.lipsync, live2d_sync.export;"
                 f"from live2d_sync.model import load_model; load_model({a.model!r})"]
         startup = min(child_cpu(base)[0] for _ in range(a.repeat))
+        print(describe())
         print(f"audio: {seconds / 60:.1f} min of speech; process start-up (imports + model load): "
               f"{startup:.2f} s CPU\n")
         print("| format | CPU s (whole process) | x real time | CPU s without start-up | x real time |")
@@ -105,6 +107,9 @@ def main():
         print("|---|---|---|---|---|---|---|")
         print(f"| {seconds / 60:.0f} min | {t_dec:.3f} | {t_feat:.3f} | {t_lstm:.3f} | {t_rows:.3f} | {t_all:.3f} "
               f"| {t_w:.3f} |")
+        gflop = lstm_flops_per_hop(m.info.members, m.info.features.dim) * len(f) / 1e9
+        print(f"\nLSTM arithmetic: {gflop:.1f} GFLOP for {seconds / 60:.0f} min, run side by side at "
+              f"{gflop / t_rows:.0f} GFLOP per CPU second")
 
 
 if __name__ == "__main__":

@@ -7,14 +7,17 @@ includes time the thread waited for a core.
 """
 import argparse
 import os
+
+# Before numpy loads OpenBLAS, which reads it once: idle BLAS threads spin and burn CPU time.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import time
 from pathlib import Path
 
 import numpy as np
 import soundfile as sf
 import soxr
+from machine import describe
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 HERE = Path(__file__).resolve().parent
 
 
@@ -26,6 +29,7 @@ def main():
     from live2d_sync.lipsync import LipSync
 
     one = np.concatenate([sf.read(p, dtype="float32")[0] for p in sorted(Path(a.real_dev).glob("*.wav"))])
+    print(describe() + "\n")
     print("| input rate | chunk | chunks | CPU p50 µs | CPU p99 µs | CPU max µs | wall p50 µs | wall p99 µs |"
           " CPU per s of audio |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -111,6 +111,9 @@ def profile(wav: Path, fmt: str) -> None:
         print(f"| {name} | {cpu:.3f} | {cpu / run[0]:.0%} | {faults} | {calls} |")
     rest = run[0] - sum(s[0] for s in stages.values())
     print(f"| everything else | {rest:.3f} | {rest / run[0]:.0%} | | |")
+    from machine import describe  # after the measurement: it runs a matrix product of its own
+
+    print("\n" + describe())
 
 
 if __name__ == "__main__":

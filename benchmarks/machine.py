@@ -1,0 +1,44 @@
+"""What machine a benchmark ran on, so that tables from different days can be compared.
+
+The same code has read 723x real time on one machine of this workplace and 300x on another:
+figures mean little without the processor and its arithmetic rate beside them.
+"""
+import platform
+import time
+
+import numpy as np
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = [line.split(":", 1) for line in f if ":" in line]
+    except OSError:
+        return platform.processor() or "unknown"
+    fields = {k.strip(): v.strip() for k, v in info}
+    mhz = fields.get("cpu MHz")
+    return f"{fields.get('model name', 'unknown')}" + (f" at {float(mhz) / 1000:.1f} GHz" if mhz else "")
+
+
+def matmul_gflops(n: int = 1024, seconds: float = 0.5) -> float:
+    """float32 GFLOP per CPU second of numpy's matrix product at n x n: the arithmetic ceiling
+    an LSTM step approaches (run with OPENBLAS_NUM_THREADS=1, as the benchmarks set it)."""
+    a = np.random.default_rng(0).standard_normal((n, n)).astype(np.float32)
+    a @ a
+    reps, t0 = 0, time.process_time()
+    while time.process_time() - t0 < seconds:
+        a @ a
+        reps += 1
+    return 2 * n ** 3 * reps / (time.process_time() - t0) / 1e9
+
+
+def lstm_flops_per_hop(hidden_sizes, input_dim: int) -> int:
+    """Multiply-adds x 2 of one hop through LSTMs of these sizes (input and recurrent products)."""
+    return sum(2 * 4 * h * (h + input_dim) for h in hidden_sizes)
+
+
+def describe() -> str:
+    import os
+
+    return (f"machine: {cpu_name()}, {os.cpu_count()} cores; float32 matrix product "
+            f"{matmul_gflops():.0f} GFLOP per CPU second")
