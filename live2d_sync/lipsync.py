@@ -26,6 +26,17 @@ SUPPORTED_FPS = (12, 24, 30, 60)
 INTENSITY_RANGE_DB = 40.0
 # The recent peak decays this fast, so a loud laugh does not shrink the mouth for minutes.
 PEAK_DECAY_DB_PER_S = 3.0
+# The room's noise floor is the quietest hop of the last few seconds: long enough that it
+# spans a pause or a stop closure (at the room's own level) in any phrase, short enough to
+# follow a fan switched on. Before a window has passed, the silence level stands in for it.
+NOISE_FLOOR_WINDOW_MS = 3000
+# Hops this close to the floor are the room, not the voice: the levels of steady noise scatter
+# by a few dB above their quietest hop.
+NOISE_MARGIN_DB = 4.0
+# A voice is at least this much louder than its room. The peak never counts as lower: without
+# it, in a pause of 15 s the decaying peak sank to the room's level and the noise alone opened
+# the mouth all the way (intensity 1.0 in silence).
+VOICE_OVER_FLOOR_DB = 20.0
 _DB_PER_LOG = 10.0 / np.log(10.0)   # log-energy (natural log of power) -> dB
 # After this long below the silence level the LSTM starts afresh, as a new stream does (the
 # model trains on stream starts in silence, so a fresh state there is one it knows), and
@@ -122,6 +133,7 @@ class LipSync:
         self._closed_index = self.names.index(CLOSED[mouth_set])
         self._closed_gain = info.closed_gain if timeline.closed_gain is None else timeline.closed_gain
         self._reset_hops = STATE_RESET_QUIET_MS // info.features.hop_ms
+        self._floor_hops = NOISE_FLOOR_WINDOW_MS // info.features.hop_ms
         self._quiet_level = timeline.silence_log_energy
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
         self._features = FeatureStream(info.features)
@@ -163,6 +175,7 @@ class LipSync:
         self._final_intensity = np.zeros(0, np.float32)
         self._final_start = 0         # hop index of _final_labels[0]
         self._peak_db = None
+        self._floor_hist = np.full(self._floor_hops - 1, self._quiet_level * _DB_PER_LOG)  # dB of recent hops
         self._finished = False
 
     # --- hop level -------------------------------------------------------------------------
@@ -269,8 +282,20 @@ class LipSync:
         else:
             peaks = list(itertools.accumulate(db.tolist(), step, initial=self._peak_db))[1:]
         self._peak_db = peaks[-1]
-        out = (db - np.array(peaks)).astype(np.float32)
-        return np.clip(1.0 + out / INTENSITY_RANGE_DB, 0.0, 1.0).astype(np.float32)
+        floor = self._noise_floor(db)
+        peak = np.maximum(np.array(peaks), floor + VOICE_OVER_FLOOR_DB)
+        # Fully shut at the range's bottom or just over the room's noise, whichever is higher.
+        bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
+        return np.clip((db - bottom) / (peak - bottom), 0.0, 1.0).astype(np.float32)
+
+    def _noise_floor(self, db: np.ndarray) -> np.ndarray:
+        """(n,) dB of new hops -> (n,) the quietest hop of the window ending at each."""
+        w = self._floor_hops
+        ext = np.concatenate([self._floor_hist, db])
+        self._floor_hist = ext[len(ext) - (w - 1):]
+        if len(db) <= 8:  # a stream's push of a hop or two: building the windowed view costs 70 us
+            return np.array([ext[i:i + w].min() for i in range(len(db))])
+        return np.lib.stride_tricks.sliding_window_view(ext, w).min(axis=1)
 
     def _hop_of(self, k: np.ndarray | int):
         """The hop an output frame shows: the one its centre falls in."""

@@ -190,18 +190,43 @@ def test_a_long_pause_makes_the_model_forget_what_came_before(speech_16k):
 
 
 def test_intensity_follows_the_decaying_peak_in_any_chunking():
-    """Mouth opening: each hop's level against a peak that decays by a fixed step per hop,
-    the same hop by hop as in blocks."""
-    from live2d_sync.lipsync import _DB_PER_LOG, INTENSITY_RANGE_DB, PEAK_DECAY_DB_PER_S
+    """Mouth opening: each hop's level between the room's noise floor (the quietest hop of the
+    last 3 s) and a peak that decays by a fixed step per hop, the same hop by hop as in blocks."""
+    from live2d_sync.lipsync import (_DB_PER_LOG, INTENSITY_RANGE_DB, NOISE_FLOOR_WINDOW_MS, NOISE_MARGIN_DB,
+                                     PEAK_DECAY_DB_PER_S, VOICE_OVER_FLOOR_DB)
 
     rng = np.random.default_rng(2)
-    log_energy = rng.normal(-5, 3, 3000)
+    # Speech-like levels with a quiet stretch, so the floor both falls and rises.
+    log_energy = np.concatenate([rng.normal(-5, 3, 1500), rng.normal(-14, 0.5, 800), rng.normal(-5, 3, 700)])
     decay = PEAK_DECAY_DB_PER_S * 10 / 1000.0
+    w = NOISE_FLOOR_WINDOW_MS // 10
+    ls = LipSync()
+    history = [ls.timeline.silence_log_energy * _DB_PER_LOG] * (w - 1)
     want, peak = [], None
     for v in (log_energy * _DB_PER_LOG).tolist():
         peak = v if peak is None else max(v, peak - decay)
-        want.append(v - peak)
-    want = np.clip(1.0 + np.array(want, np.float32) / INTENSITY_RANGE_DB, 0.0, 1.0).astype(np.float32)
-    ls = LipSync()
+        history.append(v)
+        floor = min(history[-w:])
+        top = max(peak, floor + VOICE_OVER_FLOOR_DB)
+        bottom = max(top - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
+        want.append((v - bottom) / (top - bottom))
+    want = np.clip(np.array(want), 0.0, 1.0).astype(np.float32)
     got = np.concatenate([ls._intensity(log_energy[a:b]) for a, b in ((0, 1), (1, 1), (1, 700), (700, 3000))])
     assert got.dtype == np.float32 and np.array_equal(got, want)
+
+
+def test_the_mouth_stays_shut_through_a_long_pause_in_a_quiet_or_a_noisy_room(speech_16k):
+    """Intensity reads the voice over the room: in a 30 s pause it stays near 0 whether the room
+    is silent or hisses at -50 dBFS, and speech still opens the mouth after it."""
+    rng = np.random.default_rng(4)
+    for noise_dbfs in (-90, -50):
+        def room(n):
+            return rng.normal(0, 10 ** (noise_dbfs / 20), n).astype(np.float32)
+
+        audio = np.concatenate([speech_16k + room(len(speech_16k)), room(30 * 16000), speech_16k + room(len(speech_16k))])
+        track = track_samples(audio, 16000, 24)
+        speech_frames = len(speech_16k) * 24 // 16000
+        pause = track.intensity[speech_frames + 4 * 24:speech_frames + 30 * 24]  # once the floor has seen 3 s of it
+        assert pause.max() < 0.1, noise_dbfs
+        assert np.median(track.intensity[-speech_frames:]) > 0.4, noise_dbfs
+
