@@ -99,7 +99,10 @@ def _open_error(path: Path, e: Exception) -> AudioError:
         return AudioError(f"{path}: is a folder, not an audio file")
     if path.stat().st_size == 0:
         return AudioError(f"{path}: file is empty")
-    return AudioError(f"{path}: not readable audio ({e})")
+    # FFmpeg's errors read "[Errno 1094995529] Invalid data found when processing input: 'x.wav'";
+    # the number and the repeated name tell a user nothing.
+    reason = getattr(e, "strerror", None) or str(e)
+    return AudioError(f"{path}: not readable audio ({reason})")
 
 
 def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[int, Iterator[np.ndarray]]:

@@ -31,8 +31,9 @@ def test_errors_name_the_file_and_problem(tmp_path):
     with pytest.raises(AudioError, match="empty"):
         load_audio(tmp_path / "empty.wav")
     (tmp_path / "notes.wav").write_text("these are my notes, not audio\n" * 20)
-    with pytest.raises(AudioError, match="notes.wav"):
+    with pytest.raises(AudioError, match="notes.wav: not readable audio") as e:
         load_audio(tmp_path / "notes.wav")
+    assert "Errno" not in str(e.value) and str(e.value).count("notes.wav") == 1
     with pytest.raises(AudioError, match="folder"):
         load_audio(tmp_path)
 
