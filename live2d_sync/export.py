@@ -202,7 +202,8 @@ class BatchSummary:
     def text(self) -> str:
         lines = [f"{self.files} audio files: {self.done} exported, {self.skipped} already done, "
                  f"{len(self.failed)} failed; {self.audio_s / 3600:.2f} h of audio in {self.wall_s:.1f} s"]
-        lines += [f"  failed: {p}: {msg}" for p, msg in self.failed]
+        # Audio errors already begin with the file's name; others get it in front.
+        lines += [f"  failed: {msg if msg.startswith(p + ':') else f'{p}: {msg}'}" for p, msg in self.failed]
         return "\n".join(lines)
 
 

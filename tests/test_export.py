@@ -101,6 +101,7 @@ def test_folder_export(tmp_path, speech_wav):
     again = export_tree(src, out, "tsv", jobs=1, progress=False)
     assert again.skipped == 2 and again.done == 0
     assert "2 already done" in again.text() and "1 failed" in again.text()
+    assert again.text().count("broken.wav") == 1       # the file, then what is wrong with it
 
 
 def test_frames_file_entries_equal_stream_frames(track):
