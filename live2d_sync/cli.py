@@ -76,7 +76,8 @@ def cmd_export(args) -> int:
         return _fail(str(e))
     write_track(track, out, args.format)
     if not args.quiet:
-        print(f"wrote {out} ({len(track.viseme)} frames at {args.fps} fps, {args.mouth_set} set, "
+        n = len(track.viseme)
+        print(f"wrote {out} ({n} frame{'' if n == 1 else 's'} at {args.fps} fps, {args.mouth_set} set, "
               f"lookahead {track.lookahead_ms:g} ms)")
     return 0
 
@@ -133,6 +134,7 @@ def cmd_train(args) -> int:
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob, mel_gap_prob=args.mel_gap_prob,
+                      dropout=args.dropout,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     try:
         train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
@@ -292,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of training sequences that keep the stream's start")
     t.add_argument("--aux-phone-weight", type=float, default=0.0,
                    help="weight of a training-only loss on the phone itself (0 = off)")
+    t.add_argument("--dropout", type=float, default=0.0,
+                   help="dropout on the LSTM's outputs while training (0 = off; never at inference)")
     t.add_argument("--label-jitter-ms", type=float, default=0.0,
                    help="move each label boundary by up to this much at random (training only)")
     t.add_argument("--vtlp-prob", type=float, default=0.7,

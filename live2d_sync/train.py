@@ -64,6 +64,9 @@ class TrainConfig:
     # the visemes lump together phones that sound alike but look different (P, T and K are all
     # "a stop"); asking for the phone makes the LSTM keep the cues that tell them apart.
     aux_phone_weight: float = 0.0
+    # Dropout on the LSTM's outputs in training (0 = off): a model that cannot rely on any one
+    # unit's reading of the synthetic voices may carry over better to real ones.
+    dropout: float = 0.0
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -650,6 +653,8 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
             hid, _, _ = model.hidden(x, h0, h0)
             # Output t describes hop t - d: drop the first d outputs and the last d labels.
             hid = hid[:, d:]
+            if cfg.dropout > 0:
+                hid = torch.nn.functional.dropout(hid, cfg.dropout, training=True)
             loss = loss_fn(model.out(hid).reshape(-1, N_JOINT), y[:, : y.shape[1] - d].reshape(-1))
             if model.aux is not None:
                 loss = loss + cfg.aux_phone_weight * aux_loss_fn(

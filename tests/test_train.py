@@ -308,3 +308,23 @@ def test_frequency_masking_changes_the_spectrum_not_the_labels(tiny_corpus):
     np.testing.assert_array_equal(plain[1], masked[1])
     np.testing.assert_array_equal(plain[0][:, LOG_ENERGY_INDEX], masked[0][:, LOG_ENERGY_INDEX])
     assert not np.allclose(plain[0], masked[0])
+
+
+def test_dropout_changes_training_not_the_exported_model(tiny_corpus, tmp_path):
+    """--dropout draws different weights from the same seed; the model it writes is deterministic."""
+    cfg = TrainConfig(hidden_size=16, epochs=1, steps_per_epoch=3, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5)
+    plain, dropped = tmp_path / "plain.onnx", tmp_path / "dropped.onnx"
+    train([tiny_corpus], plain, cfg, name="plain", log=lambda *_: None)
+    train([tiny_corpus], dropped, replace(cfg, dropout=0.5), name="dropped", log=lambda *_: None)
+    a, b = VisemeModel(plain), VisemeModel(dropped)
+    from live2d_sync.model import META_PREFIX
+
+    recorded = json.loads(b._session.get_modelmeta().custom_metadata_map[META_PREFIX + "train_config"])
+    assert recorded["dropout"] == 0.5
+    x = np.random.default_rng(2).normal(size=(1, 150, 28)).astype(np.float32)
+    pa, _ = a.run(x, a.initial_state())
+    pb, _ = b.run(x, b.initial_state())
+    assert not np.allclose(pa, pb)
+    again, _ = b.run(x, b.initial_state())
+    np.testing.assert_array_equal(pb, again)
