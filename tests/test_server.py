@@ -631,3 +631,28 @@ def test_python_client_streams_the_microphone(srv, monkeypatch):
     result = run(go())
     assert result.ready["sample_rate"] == 16000
     assert [as_export_entry(e) for e in result.frames] == expected_frames()
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="counts threads in /proc")
+def test_python_m_server_keeps_blas_to_one_thread():
+    """`python -m server serve` limits BLAS to one thread, as `live2d-sync serve` does: an idle
+    OpenBLAS worker spins, and it took a whole core of a two-core server."""
+    from server.testing import _free_port
+
+    def threads(**env_extra) -> int:
+        env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+        env.update(env_extra)
+        port = _free_port()
+        proc = subprocess.Popen([sys.executable, "-m", "server", "serve", "--port", str(port)], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                cwd=Path(__file__).resolve().parents[1])
+        try:
+            for line in proc.stdout:
+                if "Ctrl-C" in line:
+                    break
+            return len(os.listdir(f"/proc/{proc.pid}/task"))
+        finally:
+            proc.terminate()
+            proc.wait(30)
+
+    assert threads() == threads(OPENBLAS_NUM_THREADS="1") < threads(OPENBLAS_NUM_THREADS="2")
