@@ -92,6 +92,31 @@ def to_mono(block: np.ndarray) -> np.ndarray:
     return block.mean(axis=1, dtype=np.float32)
 
 
+# More channels than this in the second axis means the array is (channels, n), not (n, channels).
+_MAX_CHANNELS = 16
+
+
+def as_samples(samples) -> np.ndarray:
+    """Audio as callers hold it -> (n,) float32 for the pipeline.
+
+    Takes (n,) or (n, channels), as soundfile and sounddevice give it (channels are averaged),
+    floats in [-1, 1] or signed integer PCM (scaled by its full range). Refuses what would
+    otherwise run silently wrong: (channels, n), NaN or infinite samples, unsigned integers.
+    """
+    x = np.asarray(samples)
+    if x.ndim == 2 and x.shape[1] > _MAX_CHANNELS:
+        raise AudioError(f"samples of shape {x.shape} look like (channels, n); pass (n,) or (n, channels)")
+    if x.ndim not in (1, 2):
+        raise AudioError(f"samples must be (n,) or (n, channels), not of shape {x.shape}")
+    if np.issubdtype(x.dtype, np.signedinteger):
+        x = x.astype(np.float32) / np.float32(-np.iinfo(x.dtype).min)
+    elif not np.issubdtype(x.dtype, np.floating):
+        raise AudioError(f"samples must be float or signed integer PCM, not {x.dtype}")
+    elif not np.isfinite(x).all():
+        raise AudioError("samples contain NaN or infinite values")
+    return to_mono(x)
+
+
 def _open_error(path: Path, e: Exception) -> AudioError:
     if not path.exists():
         return AudioError(f"{path}: no such file")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .audio import SILENT_PEAK, AudioError, Resampler, check_sample_rate, iter_file_blocks
+from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
 from .features import LOG_ENERGY_INDEX, FeatureStream
 from .model import VisemeModel, load_model
 from .timeline import MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig
@@ -335,7 +335,7 @@ class LipSync:
         """Audio -> the analysis windows it completes (a batcher computes their features)."""
         if self._finished:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
-        x = np.asarray(samples, dtype=np.float32).reshape(-1)
+        x = as_samples(samples)
         self._samples_in += len(x)
         y = self._resampler.push(x)
         self._samples_model += len(y)
@@ -377,7 +377,11 @@ class LipSync:
         return frames_of(block, self.fps, self.mouth_set)
 
     def push(self, samples: np.ndarray) -> list[Frame]:
-        """(n,) float32 mono samples at ``sample_rate``, any n -> frames that became final."""
+        """Samples at ``sample_rate``, any n -> frames that became final.
+
+        (n,) or (n, channels) (averaged), float in [-1, 1] or signed integer PCM; NaN, infinite
+        or (channels, n) samples raise :class:`AudioError`.
+        """
         return self.frames(self.push_block(samples))
 
     def flush(self) -> list[Frame]:
@@ -509,7 +513,7 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
                   model=None, timeline: TimelineConfig = TimelineConfig(), name: str = "") -> Track:
-    """Track of in-memory audio (mono float32)."""
+    """Track of in-memory audio, in any form :meth:`LipSync.push` takes."""
     ls = LipSync(sample_rate, fps, mouth_set, model, timeline)
     return _track(ls, FrameBlock.concat(_offline_blocks(ls, [samples])), name)
 

@@ -230,3 +230,21 @@ def test_the_mouth_stays_shut_through_a_long_pause_in_a_quiet_or_a_noisy_room(sp
         assert pause.max() < 0.1, noise_dbfs
         assert np.median(track.intensity[-speech_frames:]) > 0.4, noise_dbfs
 
+
+
+def test_push_takes_audio_as_callers_hold_it_and_refuses_what_would_run_wrong(speech_16k):
+    """int16 PCM and (n, channels) arrays give the float mono frames; NaN, (channels, n) and
+    unsigned samples get an error naming the problem instead of a silently wrong track."""
+    from live2d_sync.audio import AudioError
+
+    want = track_samples(speech_16k)
+    pcm = np.round(speech_16k * 32767).astype(np.int16)
+    assert np.array_equal(track_samples(pcm).viseme, track_samples(pcm.astype(np.float32) / 32768).viseme)
+    stereo = np.stack([speech_16k, speech_16k], axis=1)
+    assert np.array_equal(track_samples(stereo).viseme, want.viseme)
+    ls = LipSync()
+    for bad, message in [(stereo.T, "look like"), (np.full(160, np.nan, np.float32), "NaN"),
+                         (np.zeros(160, np.uint8), "signed integer"), (np.zeros((2, 2, 2)), "shape")]:
+        with pytest.raises(AudioError, match=message):
+            ls.push(bad)
+    assert len(ls.push(speech_16k[:1600])) > 0                      # the stream goes on after a refusal
