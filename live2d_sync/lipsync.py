@@ -34,7 +34,7 @@ NOISE_FLOOR_WINDOW_MS = 3000
 # by a few dB above their quietest hop.
 NOISE_MARGIN_DB = 4.0
 # A voice is at least this much louder than its room. The peak never counts as lower: without
-# it, in a pause of 15 s the decaying peak sank to the room's level and the noise alone opened
+# it, in a pause of 10-20 s the decaying peak sank to the room's level and the noise alone opened
 # the mouth all the way (intensity 1.0 in silence).
 VOICE_OVER_FLOOR_DB = 20.0
 _DB_PER_LOG = 10.0 / np.log(10.0)   # log-energy (natural log of power) -> dB
