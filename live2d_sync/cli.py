@@ -85,11 +85,24 @@ def cmd_export(args) -> int:
 def cmd_eval(args) -> int:
     from pathlib import Path
 
-    from .evaluate import confusion_markdown, confusion_png, evaluate_dir, markdown_table, results_json
+    from .audio import AudioError
+    from .evaluate import eval_rows
 
     d = Path(args.dir)
     if not (d / "manifest.tsv").exists():
         return _fail(f"{d} is not a corpus folder (no manifest.tsv)")
+    try:
+        eval_rows(d)
+        return _eval(args, d)
+    except (ValueError, FileNotFoundError, AudioError) as e:
+        return _fail(str(e))
+
+
+def _eval(args, d) -> int:
+    from pathlib import Path
+
+    from .evaluate import confusion_markdown, confusion_png, evaluate_dir, markdown_table, results_json
+
     if args.sweep_closed_gain:
         from .evaluate import closure_sweep, sweep_markdown
 

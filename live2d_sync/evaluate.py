@@ -95,6 +95,25 @@ class Counts:
                     trans_ratio=div(self.changes_pred, self.changes_truth))
 
 
+def eval_rows(truth_dir: Path) -> list[dict]:
+    """The manifest's clips, once every one has what scoring needs: checked before any work, so
+    a folder with one clip short fails at once and names the file, not minutes in."""
+    rows = read_manifest(truth_dir)
+    if not rows:
+        raise ValueError(f"{truth_dir}/manifest.tsv lists no clips")
+    for r in rows:
+        if "id" not in r or "duration_s" not in r:
+            raise ValueError(f"{truth_dir}/manifest.tsv needs the columns id and duration_s")
+        try:
+            float(r["duration_s"])
+        except ValueError:
+            raise ValueError(f"{truth_dir}/manifest.tsv: {r['id']}: duration_s {r['duration_s']!r} is not a number") from None
+        for ext in (".wav", ".phones.tsv"):
+            if not (truth_dir / f"{r['id']}{ext}").is_file():
+                raise ValueError(f"{truth_dir / (r['id'] + ext)}: no such file (manifest.tsv lists {r['id']})")
+    return rows
+
+
 def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps: int = 24, model=None,
                  pred_dir: str | Path | None = None, timeline=None, progress: bool = False) -> dict:
     """Run the streaming pipeline over every clip of a corpus-layout folder and score it.
@@ -108,7 +127,7 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
     from .timeline import TimelineConfig
 
     truth_dir = Path(truth_dir)
-    rows = read_manifest(truth_dir)
+    rows = eval_rows(truth_dir)
     results = {}
     for ms in mouth_sets:
         names = MOUTH_SETS[ms]

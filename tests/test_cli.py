@@ -51,6 +51,28 @@ def test_eval_prints_table(real_dir, tmp_path):
     assert json.loads((tmp_path / "results.json").read_text())["rhubarb"]["overall"]["strict"] >= 0
 
 
+def test_eval_names_what_a_folder_lacks_before_any_work(real_dir, tmp_path):
+    """A clip whose phones are missing, a manifest with a broken duration or no clips, and
+    unreadable audio each stop `eval` with the file and the problem, not a traceback."""
+    import shutil
+
+    uid = "LJ001-0002"
+    shutil.copy(real_dir / f"{uid}.wav", tmp_path / f"{uid}.wav")
+    manifest = tmp_path / "manifest.tsv"
+    cases = [("id\tduration_s\n" + f"{uid}\t1.9\n", None, f"{uid}.phones.tsv: no such file"),
+             ("id\tduration_s\n" + f"{uid}\tlong\n", "phones", "is not a number"),
+             ("id\tduration_s\n", "phones", "lists no clips"),
+             ("id\tduration_s\n" + f"{uid}\t1.9\n", "garbage", "not readable audio")]
+    for text, extra, msg in cases:
+        manifest.write_text(text)
+        if extra == "phones":
+            shutil.copy(real_dir / f"{uid}.phones.tsv", tmp_path / f"{uid}.phones.tsv")
+        if extra == "garbage":
+            (tmp_path / f"{uid}.wav").write_text("not audio")
+        r = run("eval", tmp_path, "-q")
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (msg, r.stderr)
+
+
 def test_model_info():
     """`model` shows the shipped model's lookahead, members, closure factor and their records."""
     r = run("model")
