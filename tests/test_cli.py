@@ -73,6 +73,22 @@ def test_eval_names_what_a_folder_lacks_before_any_work(real_dir, tmp_path):
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (msg, r.stderr)
 
 
+def test_corpus_build_refuses_what_would_render_nothing(tmp_path, monkeypatch, capsys):
+    """An unknown engine, a missing text file, or an engine asked for by name that is not
+    installed stop `corpus build` with the reason, where it used to write an empty corpus."""
+    r = run("corpus", "build", "-o", tmp_path / "c", "--engines", "flite,flight", "-q")
+    assert r.returncode == 2 and "unknown engine 'flight'" in r.stderr
+    r = run("corpus", "build", "-o", tmp_path / "c", "--text", tmp_path / "nope.txt", "--engines", "flite")
+    assert r.returncode == 2 and "nope.txt: no such text file" in r.stderr and "Traceback" not in r.stderr
+    from live2d_sync import cli, tts
+    from live2d_sync.corpus import ENGINES
+
+    monkeypatch.setattr(tts, "available_engines", lambda: {e: e != "espeak" for e in ENGINES})
+    assert cli.main(["corpus", "build", "-o", str(tmp_path / "c"), "--engines", "espeak", "-q"]) == 2
+    assert "not installed here: espeak" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
 def test_model_info():
     """`model` shows the shipped model's lookahead, members, closure factor and their records."""
     r = run("model")
