@@ -79,7 +79,12 @@ def serve_command(args: argparse.Namespace) -> int:
                           default_character=args.character, limits=limits, engine=args.engine)
     try:
         config.check()
-    except ValueError as e:
+        if args.character:
+            # Asked for by name: an OBS page of a character that cannot load shows nothing, so
+            # say so now rather than in a log line under a working-looking banner.
+            from live2d_sync.character import load_character
+            load_character(args.character)
+    except ValueError as e:  # CharacterError is one
         print(f"live2d-sync serve: {e}", file=sys.stderr)
         return 2
 

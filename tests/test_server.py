@@ -656,3 +656,12 @@ def test_python_m_server_keeps_blas_to_one_thread():
             proc.wait(30)
 
     assert threads() == threads(OPENBLAS_NUM_THREADS="1") < threads(OPENBLAS_NUM_THREADS="2")
+
+
+def test_serve_refuses_a_character_that_does_not_exist():
+    """`serve --character` with a name that cannot load stops at once with the names there are,
+    instead of serving an OBS page that would show nothing."""
+    r = subprocess.run([sys.executable, "-m", "server", "serve", "--port", "0", "--character", "mochii"],
+                       capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 2 and "mochii" in r.stderr and "mochi" in r.stderr.replace("mochii", "")
+    assert "serving on" not in r.stdout
