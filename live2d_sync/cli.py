@@ -56,25 +56,26 @@ def cmd_export(args) -> int:
     from pathlib import Path
 
     from .audio import AudioError
-    from .export import EXTENSIONS, export_tree, write_track
+    from .export import EXTENSIONS, export_tree, format_for, write_track
     from .lipsync import track_file
 
     src = Path(args.input)
     if src.is_dir():
         if not args.output:
             return _fail("exporting a folder needs -o OUT_FOLDER")
-        summary = export_tree(src, args.output, args.format, args.fps, args.mouth_set, args.jobs, args.model,
+        summary = export_tree(src, args.output, args.format or "json", args.fps, args.mouth_set, args.jobs, args.model,
                               progress=not args.quiet, force=args.force, timeline=_timeline(args))
         print(summary.text())
         return 1 if summary.failed else 0
-    out = Path(args.output) if args.output else src.with_name(src.stem + EXTENSIONS[args.format])
+    fmt = args.format or format_for(args.output)
+    out = Path(args.output) if args.output else src.with_name(src.stem + EXTENSIONS[fmt])
     if out.is_dir():
-        out = out / (src.stem + EXTENSIONS[args.format])
+        out = out / (src.stem + EXTENSIONS[fmt])
     try:
         track = track_file(src, args.fps, args.mouth_set, args.model, _timeline(args))
     except (AudioError, FileNotFoundError) as e:
         return _fail(str(e))
-    write_track(track, out, args.format)
+    write_track(track, out, fmt)
     if not args.quiet:
         n = len(track.viseme)
         print(f"wrote {out} ({n} frame{'' if n == 1 else 's'} at {args.fps} fps, {args.mouth_set} set, "
@@ -275,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("export", help="write the viseme track of an audio file or a folder tree")
     e.add_argument("input", help="audio file (WAV, FLAC, OGG, MP3, ...) or a folder of them")
     e.add_argument("-o", "--output", help="output file (or folder, for a folder input)")
-    e.add_argument("--format", choices=FORMATS, default="json")
+    e.add_argument("--format", choices=FORMATS, default=None,
+                   help="default: from the output's name (.tsv, .xml, .dat, .frames.json), else json")
     e.add_argument("--mouth-set", choices=MOUTH_SETS, default="canonical")
     e.add_argument("--fps", type=int, choices=FPS_CHOICES, default=24)
     e.add_argument("--jobs", type=int, default=None, help="worker processes for a folder (default: all cores)")

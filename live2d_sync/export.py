@@ -22,6 +22,18 @@ from .visemes import CANONICAL, REST
 
 FORMATS = ("json", "tsv", "xml", "dat", "frames")
 EXTENSIONS = {"json": ".json", "tsv": ".tsv", "xml": ".xml", "dat": ".dat", "frames": ".frames.json"}
+
+
+def format_for(path: str | Path | None) -> str:
+    """The format an output file's name asks for (``x.tsv`` -> tsv, ``x.frames.json`` ->
+    frames); json for any other name, or none, as Rhubarb's default is."""
+    name = Path(path).name.lower() if path else ""
+    for fmt in sorted(FORMATS, key=lambda f: -len(EXTENSIONS[f])):  # .frames.json before .json
+        if name.endswith(EXTENSIONS[fmt]):
+            return fmt
+    return "json"
+
+
 AUDIO_EXTENSIONS = (".wav", ".flac", ".ogg", ".oga", ".opus", ".mp3", ".m4a", ".aac", ".aif", ".aiff",
                     ".wma", ".webm", ".mka")
 

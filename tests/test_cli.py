@@ -89,6 +89,18 @@ def test_corpus_build_refuses_what_would_render_nothing(tmp_path, monkeypatch, c
     assert not (tmp_path / "c").exists()
 
 
+def test_export_format_follows_the_output_name(tmp_path, speech_wav):
+    """`-o x.tsv` writes TSV, not JSON under a .tsv name; --format, when given, decides."""
+    starts = {"x.tsv": "0.00\t", "x.xml": "<?xml", "x.dat": "MohoSwitch1", "x.frames.json": '{"model"',
+              "x.json": "{", "x.txt": "{"}
+    for name, start in starts.items():
+        assert run("export", speech_wav, "-o", tmp_path / name, "-q").returncode == 0
+        assert (tmp_path / name).read_text().startswith(start), name
+    assert json.loads((tmp_path / "x.txt").read_text())["mouthCues"]
+    assert run("export", speech_wav, "-o", tmp_path / "y.tsv", "--format", "dat", "-q").returncode == 0
+    assert (tmp_path / "y.tsv").read_text().startswith("MohoSwitch1")
+
+
 def test_model_info():
     """`model` shows the shipped model's lookahead, members, closure factor and their records."""
     r = run("model")
