@@ -189,7 +189,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=cmd_render)
 
     p = sub.add_parser("plot", help="plot a JSON track: waveform, viseme runs and a strip of mouths")
-    p.add_argument("track", help="Rhubarb-format JSON track (canonical names or Rhubarb letters)")
+    p.add_argument("track", help="a JSON track: Rhubarb format (canonical names or Rhubarb letters) or `export --format frames`")
     p.add_argument("-o", "--output", help="PNG to write (default: the track's name with .png)")
     p.add_argument("--audio", help="audio file to draw (default: the track's soundFile, relative to the JSON)")
     p.add_argument("--character", "-c", default=None, help="character whose mouths fill the strip")

@@ -61,7 +61,8 @@ class JsonTrack:
 
 
 def read_json_track(path: str | Path, audio: str | Path | None = None) -> JsonTrack:
-    """Read ``{"metadata": {"soundFile", "duration"}, "mouthCues": [{"start", "end", "value"}]}``.
+    """Read ``{"metadata": {"soundFile", "duration"}, "mouthCues": [{"start", "end", "value"}]}``,
+    or an ``export --format frames`` track as the same cues.
 
     The sound file is resolved relative to the JSON's folder; ``audio`` overrides it.
     """
@@ -74,8 +75,11 @@ def read_json_track(path: str | Path, audio: str | Path | None = None) -> JsonTr
         raise PlotError(f"{path}: cannot read ({e})") from None
     except json.JSONDecodeError as e:
         raise PlotError(f"{path}: not valid JSON ({e})") from None
+    if isinstance(data, dict) and isinstance(data.get("frames"), list) and "mouthCues" not in data:
+        data = _cues_of_frames(path, data)
     if not isinstance(data, dict) or not isinstance(data.get("mouthCues"), list):
-        raise PlotError(f"{path}: not a Rhubarb JSON track (no \"mouthCues\" list)")
+        raise PlotError(f"{path}: not a Rhubarb JSON track (no \"mouthCues\" list) "
+                        f"nor an `export --format frames` track (no \"frames\" list)")
     cues = []
     for i, c in enumerate(data["mouthCues"]):
         try:
@@ -109,6 +113,28 @@ def read_json_track(path: str | Path, audio: str | Path | None = None) -> JsonTr
     else:
         sound = None
     return JsonTrack(path, sound, duration, cues, mouth_set)
+
+
+def _cues_of_frames(path: Path, data: dict) -> dict:
+    """An ``export --format frames`` track as Rhubarb cues: each run of one viseme from its
+    first frame's start to the next run's, frames lasting 1 / fps. It names no sound file."""
+    try:
+        fps = float(data["fps"])
+        frames = sorted((int(f["frame"]), str(f["viseme"])) for f in data["frames"])
+    except (KeyError, TypeError, ValueError):
+        raise PlotError(f"{path}: a frames track needs \"fps\" and frames with \"frame\" and \"viseme\"") from None
+    if fps <= 0:
+        raise PlotError(f"{path}: fps {fps:g} must be above 0")
+    cues = []
+    for k, v in frames:
+        if cues and cues[-1]["value"] == v:
+            cues[-1]["end"] = (k + 1) / fps
+        else:
+            cues.append({"start": k / fps, "end": (k + 1) / fps, "value": v})
+    meta = {"duration": (frames[-1][0] + 1) / fps if frames else 0.0}
+    if data.get("mouth_set") in MOUTH_SETS:
+        meta["mouthSet"] = data["mouth_set"]
+    return {"metadata": meta, "mouthCues": cues}
 
 
 def _color(value: str, mouth_set: str | None) -> str:

@@ -90,3 +90,21 @@ def test_contact_sheet_shows_every_mouth(tmp_path):
     assert img.shape[1] > 1000 and img.shape[0] > 300
     assert _cli("character", "sheet", "mochi", "-o", tmp_path / "m.png") == 0
     assert (tmp_path / "m.png").is_file()
+
+
+def test_a_frames_track_reads_as_the_same_cues_as_its_json_track(tmp_path, speech_wav):
+    """`export --format frames` output plots and renders too: its frames read as the cues the
+    json export of the same audio writes."""
+    from live2d_sync.export import write_track
+    from live2d_sync.lipsync import track_file
+
+    track = track_file(speech_wav, 24, "rhubarb")
+    write_track(track, tmp_path / "t.json", "json")
+    write_track(track, tmp_path / "t.frames.json", "frames")
+    from_json, from_frames = read_json_track(tmp_path / "t.json"), read_json_track(tmp_path / "t.frames.json")
+    assert from_frames.mouth_set == "rhubarb" and from_frames.sound_file is None
+    assert [v for _, _, v in from_frames.cues] == [v for _, _, v in from_json.cues]
+    # Times to the json's 2 decimals; the last cue ends with the audio in json, with its frame here.
+    edges = lambda cues: [t for c in cues for t in c[:2]][:-1]  # noqa: E731
+    assert np.allclose(edges(from_frames.cues), edges(from_json.cues), atol=0.006)
+    assert from_frames.frames(24) == from_json.frames(24)
