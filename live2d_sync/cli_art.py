@@ -173,7 +173,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                        description="Render a character speaking. OUTPUT by extension: .mp4/.mkv (H.264, "
                                    "background colour), .webm (VP9 with transparency), .mov (ProRes 4444 "
                                    "with transparency), or a folder (PNG sequence with transparency).")
-    r.add_argument("input", help="audio file (lip sync runs on it) or a Rhubarb JSON track")
+    r.add_argument("input", help="audio file (lip sync runs on it), or a JSON track (Rhubarb format or export --format frames)")
     r.add_argument("-o", "--output", required=True, help="speech.mp4, speech.webm, speech.mov or frames/")
     r.add_argument("--character", "-c", default=None, help="character name or folder (default: the default character)")
     r.add_argument("--fps", type=int, choices=FPS_CHOICES, default=24)
