@@ -84,7 +84,9 @@ def test_corpus_build_refuses_what_would_render_nothing(tmp_path, monkeypatch, c
     from live2d_sync.corpus import ENGINES
 
     monkeypatch.setattr(tts, "available_engines", lambda: {e: e != "espeak" for e in ENGINES})
-    assert cli.main(["corpus", "build", "-o", str(tmp_path / "c"), "--engines", "espeak", "-q"]) == 2
+    text = tmp_path / "s.txt"
+    text.write_text("s1\tThe boy was there.\n")
+    assert cli.main(["corpus", "build", "-o", str(tmp_path / "c"), "--text", str(text), "--engines", "espeak", "-q"]) == 2
     assert "not installed here: espeak" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
 
