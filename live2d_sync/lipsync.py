@@ -28,7 +28,7 @@ INTENSITY_RANGE_DB = 40.0
 PEAK_DECAY_DB_PER_S = 3.0
 # The room's noise floor is the quietest hop of the last few seconds: long enough that it
 # spans a pause or a stop closure (at the room's own level) in any phrase, short enough to
-# follow a fan switched on. Before a window has passed, the silence level stands in for it.
+# follow a fan switched on. Before a window has passed, it is the quietest hop so far.
 NOISE_FLOOR_WINDOW_MS = 3000
 # Hops this close to the floor are the room, not the voice: the levels of steady noise scatter
 # by a few dB above their quietest hop.
@@ -175,7 +175,10 @@ class LipSync:
         self._final_intensity = np.zeros(0, np.float32)
         self._final_start = 0         # hop index of _final_labels[0]
         self._peak_db = None
-        self._floor_hist = np.full(self._floor_hops - 1, self._quiet_level * _DB_PER_LOG)  # dB of recent hops
+        # dB of the hops before the next one; until a window has passed, the floor is the quietest
+        # hop so far (a fixed stand-in such as the silence level let a noisy room's first 3 s read
+        # as a voice: 0.85-0.9 open at -50 dBFS).
+        self._floor_hist = np.full(self._floor_hops - 1, np.inf)
         self._finished = False
 
     # --- hop level -------------------------------------------------------------------------

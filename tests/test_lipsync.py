@@ -201,7 +201,7 @@ def test_intensity_follows_the_decaying_peak_in_any_chunking():
     decay = PEAK_DECAY_DB_PER_S * 10 / 1000.0
     w = NOISE_FLOOR_WINDOW_MS // 10
     ls = LipSync()
-    history = [ls.timeline.silence_log_energy * _DB_PER_LOG] * (w - 1)
+    history = [float("inf")] * (w - 1)
     want, peak = [], None
     for v in (log_energy * _DB_PER_LOG).tolist():
         peak = v if peak is None else max(v, peak - decay)
@@ -216,8 +216,9 @@ def test_intensity_follows_the_decaying_peak_in_any_chunking():
 
 
 def test_the_mouth_stays_shut_through_a_long_pause_in_a_quiet_or_a_noisy_room(speech_16k):
-    """Intensity reads the voice over the room: in a 30 s pause it stays near 0 whether the room
-    is silent or hisses at -50 dBFS, and speech still opens the mouth after it."""
+    """Intensity reads the voice over the room: in a 30 s pause, and from the start of a stream
+    that begins in the room, it stays near 0 whether the room is silent or hisses at -50 dBFS,
+    and speech still opens the mouth after it."""
     rng = np.random.default_rng(4)
     for noise_dbfs in (-90, -50):
         def room(n):
@@ -229,6 +230,9 @@ def test_the_mouth_stays_shut_through_a_long_pause_in_a_quiet_or_a_noisy_room(sp
         pause = track.intensity[speech_frames + 4 * 24:speech_frames + 30 * 24]  # once the floor has seen 3 s of it
         assert pause.max() < 0.1, noise_dbfs
         assert np.median(track.intensity[-speech_frames:]) > 0.4, noise_dbfs
+        # A stream that starts in the room, before any voice: shut from its first frame.
+        start = track_samples(np.concatenate([room(3 * 16000), speech_16k]), 16000, 24)
+        assert start.intensity[:3 * 24 - 2].max() < 0.1, noise_dbfs
 
 
 
