@@ -662,7 +662,7 @@ def _export(data: bytes, fmt: str, fps: float, mouth_set: str, suffix: str) -> s
     try:
         track = _track_upload(data, fps, mouth_set, suffix)
     except AudioError as e:
-        raise ProtocolError("bad_audio", f"could not use the upload: {e}") from None
+        raise ProtocolError("bad_audio", str(e)) from None  # "upload: <what is wrong>"
     except ValueError as e:  # the engine refused fps or mouth set
         raise ProtocolError("unsupported_fps" if "fps" in str(e) else "bad_format", str(e)) from None
     return format_track(track, fmt)

@@ -189,9 +189,11 @@ def stream_command(args: argparse.Namespace) -> int:
             print(f"streaming the microphone to room {args.room!r}; Ctrl-C stops")
         return await stream_mic(url, args.room, sample_rate=args.rate, device=args.device, stop=stop, **kw)
 
+    from live2d_sync.audio import AudioError
+
     try:
         result = asyncio.run(main())
-    except StreamError as e:
+    except (StreamError, AudioError) as e:  # the server's refusal, or a file that is not audio
         print(f"\nlive2d-sync stream: {e}", file=sys.stderr)
         return 1
     except OSError as e:

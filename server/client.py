@@ -53,6 +53,10 @@ def load_audio(path: str | Path | bytes) -> Audio:
     """A file as it is stored where possible (16-bit files stay 16-bit, the rate is kept), so a
     stream of it gets exactly the frames ``export`` gives for the same file."""
     import soundfile as sf
+
+    from live2d_sync.audio import AudioError, decode_audio_bytes
+    if not isinstance(path, bytes) and not Path(path).is_file():
+        raise AudioError(f"{path}: no such file")
     src = io.BytesIO(path) if isinstance(path, bytes) else str(path)
     try:
         info = sf.info(src)
@@ -62,10 +66,10 @@ def load_audio(path: str | Path | bytes) -> Audio:
         x, rate = sf.read(src, dtype=dtype, always_2d=True)
     except Exception:
         # Formats libsndfile does not read (mp3, m4a, ...) go through the engine's decoder.
-        from live2d_sync.audio import decode_audio_bytes
         data = path if isinstance(path, bytes) else Path(path).read_bytes()
         rate = 48000
-        x = decode_audio_bytes(data, sample_rate=rate).astype(np.float32)[:, None]
+        name = "standard input" if isinstance(path, bytes) else str(path)
+        x = decode_audio_bytes(data, sample_rate=rate, name=name).astype(np.float32)[:, None]
     if not MIN_RATE <= rate <= MAX_RATE:
         import soxr
         x = soxr.resample(x.astype(np.float32) / (32768.0 if x.dtype == np.int16 else 1.0), rate, 48000)

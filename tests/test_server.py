@@ -283,6 +283,17 @@ def test_cli_stream_reports_refusal(srv):
     assert out.returncode == 1 and "bad_room" in out.stderr
 
 
+def test_cli_stream_names_a_missing_or_unreadable_file(srv, tmp_path):
+    """`stream --file` with a file that is not there or not audio says so, naming the file (it
+    used to report a missing file as a failure to connect to the server)."""
+    notes = tmp_path / "notes.wav"
+    notes.write_text("not audio\n" * 50)
+    for path, msg in [(tmp_path / "nope.wav", "nope.wav: no such file"), (notes, "notes.wav: not readable audio")]:
+        out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "files", "--file", str(path),
+                              "--url", srv.http_url, "--fast"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert out.returncode == 1 and msg in out.stderr and "connect" not in out.stderr, out.stderr
+
+
 def http(srv_or_url, path, data=None, headers=None, method=None):
     url = (srv_or_url if isinstance(srv_or_url, str) else srv_or_url.http_url) + path
     req = urllib.request.Request(url, data=data, headers=headers or {}, method=method)
@@ -330,6 +341,7 @@ def test_export_errors(srv, query, body, code, status):
     assert got == status
     err = json.loads(out)
     assert err["type"] == "error" and err["code"] == code and err["message"]
+    assert err["message"].count("upload") <= 1
 
 
 def test_pages_and_static(srv):
