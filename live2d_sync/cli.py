@@ -60,6 +60,12 @@ def cmd_export(args) -> int:
     from .lipsync import track_file
 
     src = Path(args.input)
+    if args.model:
+        from .model import load_model
+        try:
+            load_model(args.model)  # once here, so a bad --model is one error, not one per file
+        except (ValueError, FileNotFoundError) as e:
+            return _fail(str(e))
     if src.is_dir():
         if not args.output:
             return _fail("exporting a folder needs -o OUT_FOLDER")
@@ -248,7 +254,10 @@ def cmd_model(args) -> int:
     from .lipsync import LipSync
     from .model import VisemeModel
 
-    m = VisemeModel(args.model)
+    try:
+        m = VisemeModel(args.path or args.model)
+    except (ValueError, FileNotFoundError) as e:
+        return _fail(str(e))
     ls = LipSync(model=m)
     info = m.info
     def brief(o):
@@ -381,7 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.set_defaults(func=cmd_members)
 
     m = sub.add_parser("model", help="show the model's settings, lookahead and training record")
-    m.add_argument("--model")
+    m.add_argument("path", nargs="?", help="an .onnx model (default: the shipped one)")
+    m.add_argument("--model", help="the same as PATH")
     m.set_defaults(func=cmd_model)
 
     for mod in ("live2d_sync.cli_art", "server.cli"):

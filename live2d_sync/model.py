@@ -56,7 +56,11 @@ class VisemeModel:
         # One thread per session: the per-step work is small, and the server runs many streams.
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        self._session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        try:
+            self._session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime's own error types: a protobuf or graph it cannot load
+            reason = str(e).split(":")[-1].strip() or type(e).__name__
+            raise ValueError(f"{self.path} is not an ONNX model onnxruntime can load ({reason})") from None
         meta = self._session.get_modelmeta().custom_metadata_map
         try:
             self.info = ModelInfo(

@@ -103,6 +103,21 @@ def test_export_format_follows_the_output_name(tmp_path, speech_wav):
     assert (tmp_path / "y.tsv").read_text().startswith("MohoSwitch1")
 
 
+def test_a_model_file_that_is_missing_or_not_onnx_is_one_clear_error(tmp_path, speech_wav):
+    """`model`, `export` (a file or a folder) and `eval` name a --model that is missing or is
+    not an ONNX model, where onnxruntime's traceback came through before."""
+    (tmp_path / "voices").mkdir()
+    (tmp_path / "voices" / "a.wav").write_bytes(speech_wav.read_bytes())
+    notes = tmp_path / "notes.onnx"
+    notes.write_text("not a model")
+    for bad, msg in [(notes, "notes.onnx is not an ONNX model"), (tmp_path / "nope.onnx", "nope.onnx does not exist")]:
+        for args in (["model", bad], ["export", speech_wav, "-o", tmp_path / "a.json", "--model", bad],
+                     ["export", tmp_path / "voices", "-o", tmp_path / "tracks", "--model", bad, "-q"]):
+            r = run(*args)
+            assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+            assert r.stderr.count(msg) == 1
+
+
 def test_model_info():
     """`model` shows the shipped model's lookahead, members, closure factor and their records."""
     r = run("model")
