@@ -69,6 +69,8 @@ def cmd_export(args) -> int:
     if src.is_dir():
         if not args.output:
             return _fail("exporting a folder needs -o OUT_FOLDER")
+        if Path(args.output).exists() and not Path(args.output).is_dir():
+            return _fail(f"{args.output} is a file; exporting a folder needs -o OUT_FOLDER")
         summary = export_tree(src, args.output, args.format or "json", args.fps, args.mouth_set, args.jobs, args.model,
                               progress=not args.quiet, force=args.force, timeline=_timeline(args))
         print(summary.text())

@@ -118,6 +118,15 @@ def test_a_model_file_that_is_missing_or_not_onnx_is_one_clear_error(tmp_path, s
             assert r.stderr.count(msg) == 1
 
 
+def test_a_folder_export_onto_a_file_is_refused(tmp_path, speech_wav):
+    """`export voices/ -o a.json` with a.json a file stops at once, instead of failing every file."""
+    (tmp_path / "voices" / "act1").mkdir(parents=True)
+    (tmp_path / "voices" / "act1" / "a.wav").write_bytes(speech_wav.read_bytes())
+    (tmp_path / "a.json").write_text("{}")
+    r = run("export", tmp_path / "voices", "-o", tmp_path / "a.json", "-q")
+    assert r.returncode == 2 and "a.json is a file" in r.stderr and (tmp_path / "a.json").read_text() == "{}"
+
+
 def test_model_info():
     """`model` shows the shipped model's lookahead, members, closure factor and their records."""
     r = run("model")
