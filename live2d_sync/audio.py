@@ -117,6 +117,14 @@ def as_samples(samples) -> np.ndarray:
     return to_mono(x)
 
 
+def _file_rate(path: Path, rate: int) -> int:
+    """:func:`check_sample_rate`, with the file's name in the error."""
+    try:
+        return check_sample_rate(rate)
+    except AudioError as e:
+        raise AudioError(f"{path}: {e}") from None
+
+
 def _open_error(path: Path, e: Exception) -> AudioError:
     if not path.exists():
         return AudioError(f"{path}: no such file")
@@ -165,7 +173,7 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
         except Exception as e:
             raise AudioError(f"{path}: decoding failed ({e})") from e
 
-    return check_sample_rate(rate), gen()
+    return _file_rate(path, rate), gen()
 
 
 def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
@@ -178,8 +186,7 @@ def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
         raise AudioError(f"{path}: has no audio stream") from None
     except Exception as e:
         raise _open_error(path, e) from None
-    rate = stream.codec_context.sample_rate or stream.rate
-    check_sample_rate(rate)
+    rate = _file_rate(path, stream.codec_context.sample_rate or stream.rate)
     resampler = av.AudioResampler(format="flt", layout="mono", rate=rate)
 
     def gen() -> Iterator[np.ndarray]:

@@ -49,9 +49,13 @@ def test_resampler_is_chunking_invariant():
     assert np.array_equal(a, b)
 
 
-def test_unsupported_rate():
+def test_unsupported_rate(tmp_path):
+    """A rate outside 8-192 kHz is refused; a file's refusal names the file."""
     with pytest.raises(AudioError, match="sample rate"):
         Resampler(4000)
+    sf.write(tmp_path / "low.wav", np.zeros(4000, np.float32), 4000)
+    with pytest.raises(AudioError, match=r"low\.wav: sample rate 4000 Hz is not supported"):
+        load_audio(tmp_path / "low.wav")
 
 
 def test_decode_bytes(tmp_path):
