@@ -95,13 +95,11 @@ def cmd_eval(args) -> int:
     from pathlib import Path
 
     from .audio import AudioError
-    from .evaluate import eval_rows
 
     d = Path(args.dir)
     if not (d / "manifest.tsv").exists():
         return _fail(f"{d} is not a corpus folder (no manifest.tsv)")
-    try:
-        eval_rows(d)
+    try:  # evaluate_dir checks the folder (evaluate.eval_rows) before any work
         return _eval(args, d)
     except (ValueError, FileNotFoundError, AudioError) as e:
         return _fail(str(e))
