@@ -3,6 +3,7 @@
 The same code has read 723x real time on one machine of this workplace and 300x on another:
 figures mean little without the processor and its arithmetic rate beside them.
 """
+import os
 import platform
 import time
 
@@ -38,7 +39,5 @@ def lstm_flops_per_hop(hidden_sizes, input_dim: int) -> int:
 
 
 def describe() -> str:
-    import os
-
     return (f"machine: {cpu_name()}, {os.cpu_count()} cores; float32 matrix product "
             f"{matmul_gflops():.0f} GFLOP per CPU second")

@@ -125,7 +125,9 @@ def _file_rate(path: Path, rate: int) -> int:
         raise AudioError(f"{path}: {e}") from None
 
 
-def _open_error(path: Path, e: Exception) -> AudioError:
+def open_error(path: Path, e: Exception) -> AudioError:
+    """What is wrong with a file that could not be opened as audio (``e``: the decoder's error),
+    naming it."""
     if not path.exists():
         return AudioError(f"{path}: no such file")
     if path.is_dir():
@@ -152,7 +154,7 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
         except AudioError:
             raise
         except Exception:
-            raise _open_error(path, e) from None
+            raise open_error(path, e) from None
     rate = info.samplerate
 
     def gen() -> Iterator[np.ndarray]:
@@ -185,7 +187,7 @@ def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
     except StopIteration:
         raise AudioError(f"{path}: has no audio stream") from None
     except Exception as e:
-        raise _open_error(path, e) from None
+        raise open_error(path, e) from None
     rate = _file_rate(path, stream.codec_context.sample_rate or stream.rate)
     resampler = av.AudioResampler(format="flt", layout="mono", rate=rate)
 

@@ -165,13 +165,14 @@ def cmd_train(args) -> int:
 
 
 def cmd_corpus_build(args) -> int:
-    from .corpus import DROPPED_FILE, ENGINES, build_corpus, read_dropped
+    from .corpus import DROPPED_FILE, ENGINES, build_corpus, check_engines, read_dropped
     from .tts import available_engines
 
     engines = tuple(e.strip() for e in args.engines.split(",") if e.strip()) if args.engines else ENGINES
-    unknown = [e for e in engines if e not in ENGINES]
-    if unknown:
-        return _fail(f"unknown engine {', '.join(map(repr, unknown))} (choose from {', '.join(ENGINES)})")
+    try:
+        check_engines(engines)
+    except ValueError as e:
+        return _fail(str(e))
     if not os.path.isfile(args.text):
         return _fail(f"{args.text}: no such text file")
     have = available_engines()

@@ -65,12 +65,20 @@ def read_sentences(path: str | Path) -> list[Sentence]:
     return out
 
 
+def check_engines(engines: tuple[str, ...]) -> None:
+    """An engine name nothing here knows would render nothing, silently: refuse it."""
+    unknown = [e for e in engines if e not in ENGINES]
+    if unknown:
+        raise ValueError(f"unknown engine {', '.join(map(repr, unknown))} (choose from {', '.join(ENGINES)})")
+
+
 def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple, tuple[str, ...]]]:
     """[(engine, plan name, variants, speakers)] for every voice that reports exact timings here.
 
     Each sentence is read by one of ``speakers``, drawn per sentence when there are several
     (espeak's speaker variants of an accent, Kokoro's voices); the plan name seeds the draws.
     """
+    check_engines(engines)
     have = tts.available_engines()
     plan = []
 

@@ -296,7 +296,7 @@ class LipSync:
         w = self._floor_hops
         ext = np.concatenate([self._floor_hist, db])
         self._floor_hist = ext[len(ext) - (w - 1):]
-        if len(db) <= 8:  # a stream's push of a hop or two: building the windowed view costs 70 us
+        if len(db) <= 8:  # a stream's push of a hop or two: the windowed view cost 50 us more a push
             return np.array([ext[i:i + w].min() for i in range(len(db))])
         return np.lib.stride_tricks.sliding_window_view(ext, w).min(axis=1)
 
