@@ -149,16 +149,21 @@ def cmd_train(args) -> int:
 
     if args.delay_hops is not None and args.delay_hops < 0:
         return _fail(f"--delay-hops must be 0 or more, not {args.delay_hops}")
+    if args.distill_weight is not None and not args.teacher:
+        return _fail("--distill-weight needs --teacher (the model whose probabilities to learn)")
+    distill = (0.7 if args.distill_weight is None else args.distill_weight) if args.teacher else 0.0
+    if args.teacher and not 0 < distill <= 1:
+        return _fail(f"--distill-weight must be more than 0 and at most 1, not {distill}")
     cfg = TrainConfig(hidden_size=args.hidden, delay_hops=TrainConfig.delay_hops if args.delay_hops is None else args.delay_hops,
                       epochs=args.epochs, steps_per_epoch=args.steps, batch_size=args.batch, seed=args.seed,
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob, mel_gap_prob=args.mel_gap_prob,
-                      dropout=args.dropout,
+                      dropout=args.dropout, distill_weight=distill,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     try:
         train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
-              retarget_delay=args.delay_hops is not None)
+              retarget_delay=args.delay_hops is not None, teacher=args.teacher)
     except (ValueError, FileNotFoundError) as e:
         return _fail(str(e))
     return 0
@@ -335,6 +340,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of a training-only loss on the phone itself (0 = off)")
     t.add_argument("--dropout", type=float, default=0.0,
                    help="dropout on the LSTM's outputs while training (0 = off; never at inference)")
+    t.add_argument("--teacher", metavar="MODEL",
+                   help="an ONNX model (say an ensemble, or 'shipped') whose probabilities on the same "
+                        "augmented audio the model learns too (distillation)")
+    t.add_argument("--distill-weight", type=float, default=None,
+                   help="share of the loss that follows --teacher rather than the labels (default 0.7)")
     t.add_argument("--label-jitter-ms", type=float, default=0.0,
                    help="move each label boundary by up to this much at random (training only)")
     t.add_argument("--vtlp-prob", type=float, default=0.7,

@@ -67,6 +67,10 @@ class TrainConfig:
     # Dropout on the LSTM's outputs in training (0 = off): a model that cannot rely on any one
     # unit's reading of the synthetic voices may carry over better to real ones.
     dropout: float = 0.0
+    # Share of the loss that asks for a teacher model's probabilities (train's ``teacher``)
+    # rather than the labels: an ensemble is better on real voices than any one member, but
+    # costs each member's time at every hop; a single model taught by it may keep some of that.
+    distill_weight: float = 0.0
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -562,16 +566,50 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
     onnx.save(base, str(out))
 
 
+def _teacher(path, cfg: TrainConfig):
+    """The teacher as an inference model, checked to compute what the student computes."""
+    from .model import VisemeModel, shipped_model_path
+
+    path = shipped_model_path() if str(path) == "shipped" else path
+    t = VisemeModel(path, threads=cfg.threads)
+    if t.info.features != cfg.features:
+        raise ValueError(f"teacher {path} computes other features than the model being trained")
+    if t.info.delay_hops != cfg.delay_hops:
+        raise ValueError(f"teacher {path} has a delay of {t.info.delay_hops} hops, "
+                         f"the model being trained {cfg.delay_hops}; they must describe the same hop")
+    if t.info.classes != JOINT_NAMES:
+        raise ValueError(f"teacher {path} has other classes than this version's")
+    return t
+
+
+def teacher_probs(teacher, x: "torch.Tensor", delay_hops: int) -> "torch.Tensor":
+    """The teacher's probabilities for a (B, T, dim) batch, from a fresh state as the student
+    starts, without its first ``delay_hops`` outputs: (B, T - delay_hops, n_classes)."""
+    probs, _ = teacher.run(x.numpy(), teacher.initial_state(x.shape[0]))
+    return torch.from_numpy(probs[:, delay_hops:])
+
+
+def _soft_loss(logits, probs, labels, class_w) -> "torch.Tensor":
+    """Cross-entropy against the teacher's probabilities, each hop weighted as its label is in
+    the hard loss (so closures keep their weight) and padding (label -1) left out."""
+    hop_w = torch.where(labels >= 0, class_w[labels.clamp(min=0)], torch.zeros(()))
+    per_hop = -(probs * torch.log_softmax(logits, -1)).sum(-1)
+    return (per_hop * hop_w).sum() / hop_w.sum().clamp(min=1e-9)
+
+
 def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = TrainConfig(),
           name: str | None = None, log=print, checkpoint: str | Path | None = None,
-          init: str | Path | None = None, retarget_delay: bool = False) -> dict:
+          init: str | Path | None = None, retarget_delay: bool = False,
+          teacher: str | Path | None = None) -> dict:
     """Train on the corpus folders and write the ONNX model to ``out``; returns a report.
 
     ``checkpoint``: where to save the torch weights after each epoch; ``init``: a checkpoint or
     an ONNX model to start from (fine-tuning: same architecture, its normalisation statistics
     are kept). ``retarget_delay``: fine-tune an ONNX model to ``cfg.delay_hops`` instead of its
     own delay (the weights carry over; the labels move, and the model learns to wait longer or
-    shorter).
+    shorter). ``teacher``: an ONNX model (an ensemble, say) whose probabilities on the same
+    augmented features make ``cfg.distill_weight`` of the loss; it must share the features
+    and delay.
     """
     import torch
 
@@ -591,6 +629,12 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         if changed:
             log(f"fine-tuning {init}: using its " + ", ".join(sorted(changed)))
         cfg = replace(cfg, **arch)
+    if cfg.distill_weight and not teacher:
+        raise ValueError("a distillation weight needs a teacher model")
+    # Checked before the corpora load, so a wrong teacher fails at once.
+    teacher_model = _teacher(teacher, cfg) if teacher else None
+    if teacher_model is not None:
+        log(f"taught by {teacher} (distillation weight {cfg.distill_weight})")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     corpora, val_ids, hours = [], [], 0.0
@@ -636,7 +680,8 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     total_steps = cfg.epochs * cfg.steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / total_steps))))
-    loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32), ignore_index=-1)
+    class_w = torch.tensor(weights, dtype=torch.float32)
+    loss_fn = torch.nn.CrossEntropyLoss(weight=class_w, ignore_index=-1)
     aux_loss_fn = torch.nn.CrossEntropyLoss(ignore_index=-1)
     loader = torch.utils.data.DataLoader(_StreamOfExamples(_Examples(corpora, cfg), cfg.seed),
                                          batch_size=cfg.batch_size, num_workers=cfg.workers,
@@ -655,7 +700,11 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
             hid = hid[:, d:]
             if cfg.dropout > 0:
                 hid = torch.nn.functional.dropout(hid, cfg.dropout, training=True)
-            loss = loss_fn(model.out(hid).reshape(-1, N_JOINT), y[:, : y.shape[1] - d].reshape(-1))
+            logits, target = model.out(hid), y[:, : y.shape[1] - d]
+            loss = loss_fn(logits.reshape(-1, N_JOINT), target.reshape(-1))
+            if teacher_model is not None:
+                soft = _soft_loss(logits, teacher_probs(teacher_model, x, d), target, class_w)
+                loss = (1 - cfg.distill_weight) * loss + cfg.distill_weight * soft
             if model.aux is not None:
                 loss = loss + cfg.aux_phone_weight * aux_loss_fn(
                     model.aux(hid).reshape(-1, len(AUX_PHONES)), phone[:, : phone.shape[1] - d].reshape(-1))
@@ -677,6 +726,9 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
                   epochs=cfg.epochs, steps=total_steps, wall_s=round(elapsed), final=best, history=history,
                   created=time.strftime("%Y-%m-%d"), init=str(init) if init else None,
                   previous=previous)
+    if teacher_model is not None:
+        report["teacher"] = {"model": str(teacher), "name": teacher_model.info.name,
+                             "distill_weight": cfg.distill_weight}
     if checkpoint:
         torch.save({"state": model.state_dict(), "cfg": asdict(cfg), "epoch": cfg.epochs,
                     "report": {k: v for k, v in report.items() if k != "previous"}}, checkpoint)

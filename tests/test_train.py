@@ -328,3 +328,52 @@ def test_dropout_changes_training_not_the_exported_model(tiny_corpus, tmp_path):
     assert not np.allclose(pa, pb)
     again, _ = b.run(x, b.initial_state())
     np.testing.assert_array_equal(pb, again)
+
+
+def test_soft_loss_on_one_hot_teacher_equals_the_weighted_label_loss():
+    """A teacher as sure as the labels teaches exactly what the labels do, closure weights included."""
+    from live2d_sync.train import _soft_loss
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 30, 12, generator=g)
+    labels = torch.randint(0, 12, (2, 30), generator=g)
+    labels[1, 25:] = -1                                   # padding, ignored by both
+    w = torch.rand(12, generator=g) + 0.5
+    one_hot = torch.nn.functional.one_hot(labels.clamp(min=0), 12).float()
+    hard = torch.nn.CrossEntropyLoss(weight=w, ignore_index=-1)(logits.reshape(-1, 12), labels.reshape(-1))
+    assert _soft_loss(logits, one_hot, labels, w).item() == pytest.approx(hard.item(), rel=1e-5)
+
+
+def test_distillation_moves_the_student_towards_its_teacher(two_tiny_models, tiny_corpus, tmp_path):
+    """Trained on a teacher's probabilities, a model ends nearer the teacher than trained on labels alone."""
+    from live2d_sync.features import compute_features
+    from live2d_sync.corpus import load_utterance
+
+    _, start = two_tiny_models
+    cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=40, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5, lr=1e-2)
+    # A teacher of its own start and seed, so that it disagrees with the student's start.
+    teacher = tmp_path / "teacher.onnx"
+    train([tiny_corpus], teacher, replace(cfg, seed=5, hidden_size=20), log=lambda *_: None)
+    taught, plain = tmp_path / "taught.onnx", tmp_path / "plain.onnx"
+    report = train([tiny_corpus], taught, replace(cfg, distill_weight=1.0), init=start, teacher=teacher,
+                   log=lambda *_: None)
+    train([tiny_corpus], plain, cfg, init=start, log=lambda *_: None)
+    assert report["teacher"]["distill_weight"] == 1.0
+    uid = read_manifest(tiny_corpus)[0]["id"]
+    x = compute_features(load_utterance(tiny_corpus, uid)[0], VisemeModel(start).info.features)[None]
+    pt = _probs(teacher, x)
+
+    def kl(path):
+        return float((pt * (np.log(pt) - np.log(_probs(path, x)))).sum(-1).mean())
+    assert kl(taught) < kl(plain)
+    assert kl(taught) < kl(start)
+
+
+def test_a_teacher_that_describes_another_hop_is_refused(two_tiny_models, tiny_corpus, tmp_path):
+    """A teacher with another delay would teach the wrong hop's mouth: refused, naming both delays."""
+    teacher, _ = two_tiny_models
+    cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=1, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5, delay_hops=4, distill_weight=0.5)
+    with pytest.raises(ValueError, match="delay of 2 hops.*4"):
+        train([tiny_corpus], tmp_path / "x.onnx", cfg, teacher=teacher, log=lambda *_: None)
