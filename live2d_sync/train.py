@@ -582,7 +582,7 @@ def _teacher(path, cfg: TrainConfig):
     return t
 
 
-def teacher_probs(teacher, x: "torch.Tensor", delay_hops: int) -> "torch.Tensor":
+def _teacher_probs(teacher, x: "torch.Tensor", delay_hops: int) -> "torch.Tensor":
     """The teacher's probabilities for a (B, T, dim) batch, from a fresh state as the student
     starts, without its first ``delay_hops`` outputs: (B, T - delay_hops, n_classes)."""
     probs, _ = teacher.run(x.numpy(), teacher.initial_state(x.shape[0]))
@@ -703,7 +703,7 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
             logits, target = model.out(hid), y[:, : y.shape[1] - d]
             loss = loss_fn(logits.reshape(-1, N_JOINT), target.reshape(-1))
             if teacher_model is not None:
-                soft = _soft_loss(logits, teacher_probs(teacher_model, x, d), target, class_w)
+                soft = _soft_loss(logits, _teacher_probs(teacher_model, x, d), target, class_w)
                 loss = (1 - cfg.distill_weight) * loss + cfg.distill_weight * soft
             if model.aux is not None:
                 loss = loss + cfg.aux_phone_weight * aux_loss_fn(
