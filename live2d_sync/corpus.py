@@ -52,6 +52,8 @@ class Sentence:
 
 def read_sentences(path: str | Path) -> list[Sentence]:
     """``id<TAB>text`` lines (the arctic prompts' layout) or plain lines of text."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: no such text file")
     out = []
     for i, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines()):
         line = line.strip()
