@@ -499,17 +499,23 @@ def _weights_by_role(m, names: bool = False, member: int | None = None) -> dict:
     from onnx import numpy_helper
 
     k = member or 0
-    lstm = [n for n in m.graph.node if n.op_type == "LSTM"][k]
-    matmul = [n for n in m.graph.node if n.op_type == "MatMul"][k]
-    prefix = f"members.{k}." if member is not None and any(
-        i.name.startswith("members.") for i in m.graph.initializer) else "m."
+    nodes = m.graph.node
+    # Found by the graph's shape, not by name: the exporter stores a tensor two members share
+    # (fine-tunes of one start keep its normalisation) once, and the second reads it through
+    # an Identity node.
+    alias = {n.output[0]: n.input[0] for n in nodes if n.op_type == "Identity"}
+    lstm = [n for n in nodes if n.op_type == "LSTM"][k]
+    matmul = [n for n in nodes if n.op_type == "MatMul"][k]
+    sub = [n for n in nodes if n.op_type == "Sub" and n.input[0] == "features"][k]
+    div = next(n for n in nodes if n.op_type == "Div" and n.input[0] == sub.output[0])
+    add = next(n for n in nodes if n.op_type == "Add" and matmul.output[0] in n.input)
+    bias = next(i for i in add.input if i != matmul.output[0])
     roles = {lstm.input[1]: "lstm.W", lstm.input[2]: "lstm.R", lstm.input[3]: "lstm.B",
-             matmul.input[1]: "out.W", prefix + "out.bias": "m.out.bias", prefix + "mean": "m.mean",
-             prefix + "std": "m.std"}
+             matmul.input[1]: "out.W", bias: "m.out.bias", sub.input[1]: "m.mean", div.input[1]: "m.std"}
     if names:
         return roles
     init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
-    return {role: init[name] for name, role in roles.items()}
+    return {role: init[alias.get(name, name)] for name, role in roles.items()}
 
 
 def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = None,

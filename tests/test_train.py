@@ -234,6 +234,11 @@ def test_ensemble_averages_its_members_and_streams_like_one_model(two_tiny_model
     assert streamed == whole and len(set(whole)) > 1
     with pytest.raises(ValueError, match="ensemble"):
         train([], tmp_path / "x.onnx", TrainConfig(), init=out)
+    # Split again (the two share their start's normalisation, which the file stores once),
+    # each member gives its model's probabilities.
+    from live2d_sync.train import split_ensemble
+    for original, member in zip((a, b), split_ensemble(out, tmp_path / "split")):
+        np.testing.assert_allclose(_probs(member, x), _probs(original, x), atol=1e-6)
 
 
 def test_weight_average_of_fine_tunes(two_tiny_models, tiny_corpus, tmp_path):
