@@ -156,7 +156,7 @@ def cmd_train(args) -> int:
                       closed_weight=args.closed_weight, threads=args.threads, lr=args.lr,
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob, mel_gap_prob=args.mel_gap_prob,
-                      dropout=args.dropout, distill_weight=distill,
+                      dropout=args.dropout, distill_weight=distill, false_closure_weight=args.false_closure_weight,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     try:
         train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
@@ -338,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of a training-only loss on the phone itself (0 = off)")
     t.add_argument("--dropout", type=float, default=0.0,
                    help="dropout on the LSTM's outputs while training (0 = off; never at inference)")
+    t.add_argument("--false-closure-weight", type=float, default=0.0,
+                   help="weight of a loss against the closed mouth at stops, nasals and F/V "
+                        "not made with the lips together (0 = off)")
     t.add_argument("--teacher", metavar="MODEL",
                    help="an ONNX model (say an ensemble, or 'shipped') whose probabilities on the same "
                         "augmented audio the model learns too (distillation)")

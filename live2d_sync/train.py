@@ -71,6 +71,12 @@ class TrainConfig:
     # rather than the labels: an ensemble is better on real voices than any one member, but
     # costs each member's time at every hop; a single model taught by it may keep some of that.
     distill_weight: float = 0.0
+    # Weight of a loss on the closed mouth's probability at the hops most often taken for a
+    # closure on real voices: the stops and nasals made behind the lips (T D N K G, TH DH) and
+    # the lip-teeth F V, together about two thirds of the false closures on real_dev. Plain
+    # cross-entropy spends little of its gradient there once the label wins; this asks for the
+    # closure itself to stay unlikely (0 = off).
+    false_closure_weight: float = 0.0
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -595,6 +601,23 @@ def _teacher_probs(teacher, x: "torch.Tensor", delay_hops: int) -> "torch.Tensor
     return torch.from_numpy(probs[:, delay_hops:])
 
 
+# Joint classes whose hops the false-closure loss covers (TrainConfig.false_closure_weight).
+CONFUSABLE_WITH_CLOSED = (JOINT.index(("D", "B")), JOINT.index(("F", "G")))
+
+
+def _false_closure_loss(logits, labels) -> "torch.Tensor":
+    """Mean of -log(1 - P(closed)) over the hops labelled with a class in
+    :data:`CONFUSABLE_WITH_CLOSED`; 0 when there are none. (B, T, classes), (B, T)."""
+    on = torch.zeros_like(labels, dtype=torch.bool)
+    for c in CONFUSABLE_WITH_CLOSED:
+        on |= labels == c
+    if not on.any():
+        return logits.new_zeros(())
+    lg = logits[on]
+    others = torch.cat([lg[:, :CLOSED_CLASS], lg[:, CLOSED_CLASS + 1:]], 1)
+    return (torch.logsumexp(lg, -1) - torch.logsumexp(others, -1)).mean()
+
+
 def _soft_loss(logits, probs, labels, class_w) -> "torch.Tensor":
     """Cross-entropy against the teacher's probabilities, each hop weighted as its label is in
     the hard loss (so closures keep their weight) and padding (label -1) left out."""
@@ -711,6 +734,8 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
             if teacher_model is not None:
                 soft = _soft_loss(logits, _teacher_probs(teacher_model, x, d), target, class_w)
                 loss = (1 - cfg.distill_weight) * loss + cfg.distill_weight * soft
+            if cfg.false_closure_weight > 0:
+                loss = loss + cfg.false_closure_weight * _false_closure_loss(logits, target)
             if model.aux is not None:
                 loss = loss + cfg.aux_phone_weight * aux_loss_fn(
                     model.aux(hid).reshape(-1, len(AUX_PHONES)), phone[:, : phone.shape[1] - d].reshape(-1))

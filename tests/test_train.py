@@ -382,3 +382,44 @@ def test_a_teacher_that_describes_another_hop_is_refused(two_tiny_models, tiny_c
                       threads=1, val_sentences=0.5, delay_hops=4, distill_weight=0.5)
     with pytest.raises(ValueError, match="delay of 2 hops.*4"):
         train([tiny_corpus], tmp_path / "x.onnx", cfg, teacher=teacher, log=lambda *_: None)
+
+
+def test_false_closure_loss_covers_only_the_hops_taken_for_closures():
+    """The loss is -log(1 - P(closed)) over stop, nasal and F/V hops; other hops and padding add nothing."""
+    from live2d_sync.train import CLOSED_CLASS, CONFUSABLE_WITH_CLOSED, _false_closure_loss
+    from live2d_sync.visemes import N_JOINT
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 20, N_JOINT, generator=g)
+    labels = torch.full((2, 20), CLOSED_CLASS)
+    assert _false_closure_loss(logits, labels).item() == 0.0
+    labels[0, 3], labels[1, 7], labels[1, 8] = CONFUSABLE_WITH_CLOSED[0], CONFUSABLE_WITH_CLOSED[1], -1
+    p = torch.softmax(logits, -1)[..., CLOSED_CLASS]
+    want = -(torch.log(1 - p[0, 3]) + torch.log(1 - p[1, 7])) / 2
+    assert _false_closure_loss(logits, labels).item() == pytest.approx(want.item(), rel=1e-5)
+
+
+def test_false_closure_weight_makes_closures_unlikely_at_stops(two_tiny_models, tiny_corpus, tmp_path):
+    """Fine-tuned with the false-closure loss, a model gives the closed mouth less weight at T, D, N, K, F, V."""
+    from live2d_sync.corpus import load_utterance
+    from live2d_sync.features import compute_features
+    from live2d_sync.train import CLOSED_CLASS, CONFUSABLE_WITH_CLOSED, _labels
+
+    _, start = two_tiny_models
+    cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=60, batch_size=2, seq_hops=200, workers=0,
+                      threads=1, val_sentences=0.5, lr=1e-2)
+    weighted, plain = tmp_path / "weighted.onnx", tmp_path / "plain.onnx"
+    train([tiny_corpus], weighted, replace(cfg, false_closure_weight=10.0), init=start, log=lambda *_: None)
+    train([tiny_corpus], plain, cfg, init=start, log=lambda *_: None)
+    fc, d = VisemeModel(start).info.features, VisemeModel(start).info.delay_hops
+    at_stops = {}
+    for path in (weighted, plain):
+        ps = []
+        for r in read_manifest(tiny_corpus):
+            audio, phones = load_utterance(tiny_corpus, r["id"])
+            x = compute_features(audio, fc)
+            y = _labels(phones, len(x), fc)
+            p = _probs(path, x[None])[0, d:, CLOSED_CLASS]      # step t describes hop t - d
+            ps.append(p[np.isin(y[:len(p)], CONFUSABLE_WITH_CLOSED)])
+        at_stops[path] = float(np.concatenate(ps).mean())
+    assert at_stops[weighted] < 0.9 * at_stops[plain]
