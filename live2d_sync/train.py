@@ -73,7 +73,7 @@ class TrainConfig:
     distill_weight: float = 0.0
     # Weight of a loss on the closed mouth's probability at the hops most often taken for a
     # closure on real voices: the stops and nasals made behind the lips (T D N K G, TH DH) and
-    # the lip-teeth F V, together about two thirds of the false closures on real_dev. Plain
+    # the lip-teeth F V, together 59 % of v4's false closures on real_dev (202 of 341 frames). Plain
     # cross-entropy spends little of its gradient there once the label wins; this asks for the
     # closure itself to stay unlikely (0 = off).
     false_closure_weight: float = 0.0
