@@ -146,6 +146,8 @@ def cmd_train(args) -> int:
 
     if args.delay_hops is not None and args.delay_hops < 0:
         return _fail(f"--delay-hops must be 0 or more, not {args.delay_hops}")
+    if args.false_closure_weight < 0:
+        return _fail(f"--false-closure-weight must be 0 or more, not {args.false_closure_weight}")
     if args.distill_weight is not None and not args.teacher:
         return _fail("--distill-weight needs --teacher (the model whose probabilities to learn)")
     distill = (0.7 if args.distill_weight is None else args.distill_weight) if args.teacher else 0.0

@@ -73,9 +73,10 @@ class TrainConfig:
     distill_weight: float = 0.0
     # Weight of a loss on the closed mouth's probability at the hops most often taken for a
     # closure on real voices: the stops and nasals made behind the lips (T D N K G, TH DH) and
-    # the lip-teeth F V, together 59 % of v4's false closures on real_dev (202 of 341 frames). Plain
-    # cross-entropy spends little of its gradient there once the label wins; this asks for the
-    # closure itself to stay unlikely (0 = off).
+    # the lip-teeth F V, together 59 % of v4's false closures on real_dev (202 of 341 frames).
+    # Cross-entropy only asks for the right label to win there; this asks for the closure itself
+    # to stay unlikely (0 = off). Measured on v4's members, it made closures less likely
+    # everywhere and lowered precision at the same recall (README), so it is off.
     false_closure_weight: float = 0.0
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0

@@ -171,11 +171,12 @@ def test_combining_models_needs_two(tmp_path):
         assert r.returncode != 0 and "at least two" in r.stderr
 
 
-def test_train_refuses_a_negative_delay(tmp_path):
-    """`train --delay-hops -1` names the flag and stops before reading any corpus."""
+@pytest.mark.parametrize("flag", ["--delay-hops", "--false-closure-weight"])
+def test_train_refuses_a_negative_setting(tmp_path, flag):
+    """`train --delay-hops -1` (or a negative loss weight) names the flag and stops before reading any corpus."""
     pytest.importorskip("torch", reason="training needs the 'train' extra")
-    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--delay-hops", "-1")
-    assert r.returncode != 0 and "--delay-hops" in r.stderr and "Traceback" not in r.stderr
+    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", flag, "-1")
+    assert r.returncode != 0 and flag in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.onnx").exists()
 
 
