@@ -122,7 +122,7 @@ def _eval(args, d) -> int:
     sets = tuple(args.mouth_set) if args.mouth_set else ("rhubarb", "canonical")
     out = Path(args.out) if args.out else None
     res = evaluate_dir(d, sets, args.fps, args.model, pred_dir=(out / "tracks") if out else None,
-                       timeline=_timeline(args), progress=not args.quiet)
+                       timeline=_timeline(args), progress=not args.quiet, group_by=args.group_by)
     print(markdown_table(res, per_clip=not args.no_clips))
     for ms, r in res.items():
         print(f"### confusion, {ms} set (rows truth, columns prediction)\n")
@@ -310,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--model")
     v.add_argument("--out", help="folder for results.json, confusion PNGs and the predicted tracks")
     v.add_argument("--no-clips", action="store_true", help="only the overall rows")
+    v.add_argument("--group-by", metavar="COLUMN",
+                   help="also pool the clips by a manifest column (speaker, label_source, ...)")
     v.add_argument("--sweep-closed-gain", metavar="F,F,...",
                    help="score at each closure factor instead, and read where the trade-off crosses "
                         "65 %% closed R±1 and 45 %% precision (Rhubarb set unless --mouth-set)")

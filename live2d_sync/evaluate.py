@@ -115,12 +115,15 @@ def eval_rows(truth_dir: Path) -> list[dict]:
 
 
 def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps: int = 24, model=None,
-                 pred_dir: str | Path | None = None, timeline=None, progress: bool = False) -> dict:
+                 pred_dir: str | Path | None = None, timeline=None, progress: bool = False,
+                 group_by: str | None = None) -> dict:
     """Run the streaming pipeline over every clip of a corpus-layout folder and score it.
 
     Returns ``{set: {"clips": {id: metrics}, "overall": metrics, "counts": Counts}}``. With
     ``pred_dir``, also writes each clip's Rhubarb-format JSON to ``pred_dir/<set>/`` (what
-    ``shared/tools/score.py`` reads).
+    ``shared/tools/score.py`` reads). With ``group_by``, a manifest column, each set also has
+    ``"groups": {value: {"clips": n, "overall": metrics}}``, its clips pooled by their value of that column:
+    speakers, say, or who labelled them, since one source's labels can favour one method.
     """
     from .export import format_track
     from .lipsync import track_file
@@ -128,12 +131,16 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
 
     truth_dir = Path(truth_dir)
     rows = eval_rows(truth_dir)
+    if group_by and group_by not in rows[0]:
+        raise ValueError(f"{truth_dir}/manifest.tsv has no column {group_by!r} to group by "
+                         f"(it has {', '.join(rows[0])})")
     results = {}
     for ms in mouth_sets:
         names = MOUTH_SETS[ms]
         closed = names.index(CLOSED[ms])
         overall = Counts(len(names))
         clips = {}
+        groups: dict[str, list] = {}
         it = rows
         if progress:
             from tqdm import tqdm
@@ -150,10 +157,17 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
             c = Counts(len(names)).add(truth, pred, closed, duration_ms / 1000.0)
             overall.merge(c)
             clips[uid] = c.metrics()
+            if group_by:
+                g = groups.setdefault(r[group_by], [0, Counts(len(names))])
+                g[0] += 1
+                g[1].merge(c)
             if pred_dir:
                 (Path(pred_dir) / ms).mkdir(parents=True, exist_ok=True)
                 (Path(pred_dir) / ms / f"{uid}.json").write_text(format_track(track, "json"))
         results[ms] = dict(clips=clips, overall=overall.metrics(), counts=overall, labels=list(names))
+        if group_by:
+            results[ms]["groups"] = {v: dict(clips=n, overall=c.metrics()) for v, (n, c) in sorted(groups.items())}
+            results[ms]["group_by"] = group_by
     return results
 
 
@@ -225,7 +239,9 @@ def markdown_table(results: dict, per_clip: bool = True) -> str:
     head = "| {} | strict % | ±1 % | closed R % | closed R±1 % | closed P % | trans. ratio |"
     for ms, r in results.items():
         out += [f"### {ms} set", "", head.format("clip"), "|---|---|---|---|---|---|---|"]
-        rows = ([("**overall**", r["overall"])] + (list(r["clips"].items()) if per_clip else []))
+        groups = [(f"{r['group_by']}={v} ({g['clips']} clip{'s' if g['clips'] != 1 else ''})", g["overall"])
+                  for v, g in r.get("groups", {}).items()]
+        rows = [("**overall**", r["overall"])] + groups + (list(r["clips"].items()) if per_clip else [])
         for name, m in rows:
             out.append(f"| {name} | " + " | ".join(_fmt(m[k], k != "trans_ratio") for k in METRICS) + " |")
         out.append("")

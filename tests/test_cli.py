@@ -44,11 +44,15 @@ def test_export_silent_file_is_an_error(tmp_path):
 
 def test_eval_prints_table(real_dir, tmp_path):
     """`eval DIR` prints both sets' tables and writes results and confusion PNGs."""
-    r = run("eval", real_dir, "--out", tmp_path, "-q")
+    r = run("eval", real_dir, "--out", tmp_path, "-q", "--group-by", "speaker")
     assert r.returncode == 0, r.stderr
     assert "### rhubarb set" in r.stdout and "### canonical set" in r.stdout and "closed R±1" in r.stdout
+    assert "| speaker=mfa-m1 (1 clip) |" in r.stdout
     assert (tmp_path / "confusion_rhubarb.png").stat().st_size > 1000
-    assert json.loads((tmp_path / "results.json").read_text())["rhubarb"]["overall"]["strict"] >= 0
+    res = json.loads((tmp_path / "results.json").read_text())["rhubarb"]
+    assert res["overall"]["strict"] >= 0 and set(res["groups"]) == {"LJ", "mfa-m1", "praatio-bobby"}
+    r = run("eval", real_dir, "-q", "--group-by", "voice")
+    assert r.returncode == 2 and "no column 'voice'" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_eval_names_what_a_folder_lacks_before_any_work(real_dir, tmp_path):

@@ -3,7 +3,7 @@ import pytest
 
 from dataclasses import replace
 
-from live2d_sync.evaluate import Counts, closure_sweep, evaluate_dir, sweep_markdown, truth_frames
+from live2d_sync.evaluate import Counts, closure_sweep, evaluate_dir, markdown_table, sweep_markdown, truth_frames
 from live2d_sync.timeline import TimelineConfig
 from live2d_sync.visemes import MOUTH_SETS
 
@@ -59,3 +59,26 @@ def test_closure_sweep_trades_closures_found_against_false_ones(real_dir):
     assert point["closed_R1"] == pytest.approx(0.65)
     assert 0.25 <= point["gain"] <= 4.0
     assert "closure factor sweep" in sweep_markdown(sweep)
+
+
+def test_evaluate_dir_pools_clips_by_a_manifest_column(real_dir, tmp_path):
+    """`group_by` pools the clips sharing a manifest value: frame-weighted, as the overall row is."""
+    import shutil
+
+    for f in real_dir.iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    lines = (real_dir / "manifest.tsv").read_text().splitlines()
+    col = lines[0].split("\t").index("label_source")
+    rows = [line.split("\t") for line in lines[1:]]
+    for r in rows:
+        r[col] = "read" if r[0] in ("LJ001-0002", "bobby") else "spontaneous"
+    (tmp_path / "manifest.tsv").write_text("\n".join([lines[0]] + ["\t".join(r) for r in rows]) + "\n")
+    res = evaluate_dir(tmp_path, ("rhubarb",), group_by="label_source")["rhubarb"]
+    assert {v: g["clips"] for v, g in res["groups"].items()} == {"read": 2, "spontaneous": 1}
+    frames = {"LJ001-0002": np.ceil(1.9 * 24 - 0.5), "bobby": np.ceil(1.195 * 24 - 0.5)}
+    pooled = sum(res["clips"][c]["strict"] * n for c, n in frames.items()) / sum(frames.values())
+    assert res["groups"]["read"]["overall"]["strict"] == pytest.approx(pooled)
+    assert res["groups"]["spontaneous"]["overall"] == res["clips"]["mfa_michael"]
+    assert "label_source=read (2 clips)" in markdown_table({"rhubarb": res})
+    with pytest.raises(ValueError, match="no column 'speakers'"):
+        evaluate_dir(tmp_path, ("rhubarb",), group_by="speakers")
