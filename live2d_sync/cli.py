@@ -110,6 +110,9 @@ def _eval(args, d) -> int:
     if args.sweep_closed_gain:
         from .evaluate import closure_sweep, sweep_markdown
 
+        if args.group_by:
+            return _fail("--group-by pools eval's tables; a --sweep-closed-gain reads the folder as one")
+
         try:
             gains = [float(g) for g in args.sweep_closed_gain.split(",")]
         except ValueError:

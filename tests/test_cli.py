@@ -53,6 +53,8 @@ def test_eval_prints_table(real_dir, tmp_path):
     assert res["overall"]["strict"] >= 0 and set(res["groups"]) == {"LJ", "mfa-m1", "praatio-bobby"}
     r = run("eval", real_dir, "-q", "--group-by", "voice")
     assert r.returncode == 2 and "no column 'voice'" in r.stderr and "Traceback" not in r.stderr
+    r = run("eval", real_dir, "-q", "--group-by", "speaker", "--sweep-closed-gain", "1,2")
+    assert r.returncode == 2 and "--group-by" in r.stderr
 
 
 def test_eval_names_what_a_folder_lacks_before_any_work(real_dir, tmp_path):
