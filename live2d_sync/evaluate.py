@@ -122,8 +122,9 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
     Returns ``{set: {"clips": {id: metrics}, "overall": metrics, "counts": Counts}}``. With
     ``pred_dir``, also writes each clip's Rhubarb-format JSON to ``pred_dir/<set>/`` (what
     ``shared/tools/score.py`` reads). With ``group_by``, a manifest column, each set also has
-    ``"groups": {value: {"clips": n, "overall": metrics}}``, its clips pooled by their value of that column:
-    speakers, say, or who labelled them, since one source's labels can favour one method.
+    ``"groups": {value: {"clips": n, "overall": metrics}}``: its clips pooled by their value
+    of that column (speakers, say, or who labelled them, since one source's labels can favour
+    one method).
     """
     from .export import format_track
     from .lipsync import track_file
