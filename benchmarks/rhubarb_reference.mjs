@@ -2,7 +2,7 @@
 //
 // Uses the WebAssembly port of Rhubarb on npm (rhubarb-lip-sync-wasm, MIT; pocketsphinx inside),
 // given each clip's transcript, and writes Rhubarb's JSON per clip, which
-// ../shared/tools/score.py and `live2d-sync eval` read:
+// ../shared/tools/score.py scores:
 //
 //   npm install --prefix /tmp/rhubarb rhubarb-lip-sync-wasm@0.1.8
 //   node benchmarks/rhubarb_reference.mjs /tmp/rhubarb ../shared/data/real_dev /tmp/rhubarb/tracks

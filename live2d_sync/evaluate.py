@@ -11,6 +11,7 @@ mouths by the tables of :mod:`visemes`. Measures per clip and pooled over frames
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -141,7 +142,7 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
         closed = names.index(CLOSED[ms])
         overall = Counts(len(names))
         clips = {}
-        groups: dict[str, list] = {}
+        groups: dict[str, list[Counts]] = {}   # each clip's counts, by its group_by value
         it = rows
         if progress:
             from tqdm import tqdm
@@ -159,15 +160,14 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
             overall.merge(c)
             clips[uid] = c.metrics()
             if group_by:
-                g = groups.setdefault(r[group_by], [0, Counts(len(names))])
-                g[0] += 1
-                g[1].merge(c)
+                groups.setdefault(r[group_by], []).append(c)
             if pred_dir:
                 (Path(pred_dir) / ms).mkdir(parents=True, exist_ok=True)
                 (Path(pred_dir) / ms / f"{uid}.json").write_text(format_track(track, "json"))
         results[ms] = dict(clips=clips, overall=overall.metrics(), counts=overall, labels=list(names))
         if group_by:
-            results[ms]["groups"] = {v: dict(clips=n, overall=c.metrics()) for v, (n, c) in sorted(groups.items())}
+            pooled = {v: functools.reduce(Counts.merge, cs, Counts(len(names))) for v, cs in groups.items()}
+            results[ms]["groups"] = {v: dict(clips=len(groups[v]), overall=pooled[v].metrics()) for v in sorted(groups)}
             results[ms]["group_by"] = group_by
     return results
 

@@ -609,9 +609,7 @@ CONFUSABLE_WITH_CLOSED = (JOINT.index(("D", "B")), JOINT.index(("F", "G")))
 def _false_closure_loss(logits, labels) -> "torch.Tensor":
     """Mean of -log(1 - P(closed)) over the hops labelled with a class in
     :data:`CONFUSABLE_WITH_CLOSED`; 0 when there are none. (B, T, classes), (B, T)."""
-    on = torch.zeros_like(labels, dtype=torch.bool)
-    for c in CONFUSABLE_WITH_CLOSED:
-        on |= labels == c
+    on = torch.isin(labels, torch.tensor(CONFUSABLE_WITH_CLOSED))
     if not on.any():
         return logits.new_zeros(())
     lg = logits[on]
