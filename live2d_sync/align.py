@@ -1,9 +1,18 @@
-"""DTW audio time-warping: carry a labelled rendition's track onto another recording of the text.
+"""Labels fitted to audio: DTW transfer between recordings, and closures snapped to the sound.
+
+DTW audio time-warping carries a labelled rendition's track onto another recording of the text.
 
 As in the reference paper: two recordings of the same sentence are aligned by dynamic time
 warping of their cepstra, and each hop of the unlabelled one takes the label of the hop of
 the labelled one it is matched to. Used to label recordings nobody aligned, such as a user
 reading the prompts in their own voice, from a synthetic rendition with exact timings.
+
+A synthesizer's timings are exact for its own segmentation, but each voice's database was cut
+by its own conventions: measured on the corpora (medians), a diphone voice's P begins 10-16 ms
+before the sound stops and ends 15-20 ms after the burst, a statistical voice's B begins 22 ms
+early, and the neural voice's P 8 ms late. The lips close when the sound stops and open at the burst,
+so :func:`snap_closures` moves each closed-mouth phone's edges to those moments when the audio
+shows them clearly, and every voice teaches the same closure.
 """
 from __future__ import annotations
 
@@ -12,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .features import FeatureConfig, compute_features
+from .visemes import SILENCE, Phone, split_phone
 
 # Cepstra without c0 (loudness) and without deltas: the spectral shape is what two voices saying
 # the same phone share; per-utterance normalisation removes each voice's own average timbre.
@@ -123,3 +133,85 @@ def label_own_recordings(recordings_dir: str | Path, reference_corpus: str | Pat
                          sentence=sid))
     write_manifest(out, rows)
     return rows
+
+
+# Phones the mouth is closed for (the M / A shape).
+CLOSED_PHONES = frozenset({"M", "B", "P"})
+# Every stop and nasal: the sound stops or drops at their closure whatever makes it.
+STOP_PHONES = CLOSED_PHONES | {"T", "D", "K", "G", "N", "NG"}
+SNAP_HOP_MS = 2.5          # fine enough that snapping adds no error of its own at a 10 ms hop
+SNAP_WINDOW_MS = 10        # one pitch period or two: short enough to see a 10 ms closure onset
+# A lip closure cuts the sound above the voice bar and the nasal murmur by 15-40 dB within
+# 10 ms; a change smaller than this is a vowel's own movement, and the label stays where it is.
+SNAP_MIN_JUMP_DB = 9.0
+SNAP_MIN_PHONE_MS = 10     # what a neighbour, or the closure itself, keeps after a move
+
+
+def _emphasised_level_db(audio: np.ndarray, sample_rate: int) -> tuple[np.ndarray, float]:
+    """(n,) audio -> (frames,) level in dB of the pre-emphasised signal every SNAP_HOP_MS.
+
+    Pre-emphasis weakens what sounds through closed lips (the voice bar of a B, the murmur of
+    an M), so a closure shows as a drop for every closed phone. Frame ``i`` is centred on
+    ``i * hop``; the second value is the hop in seconds.
+    """
+    x = np.asarray(audio, np.float64)
+    x = np.concatenate([x[:1], x[1:] - 0.97 * x[:-1]]) if len(x) else x
+    hop = max(1, int(round(sample_rate * SNAP_HOP_MS / 1000)))
+    half = max(1, int(round(sample_rate * SNAP_WINDOW_MS / 2000)))
+    c = np.concatenate([[0.0], np.cumsum(x * x)])
+    centres = np.arange(0, len(x), hop)
+    lo, hi = np.clip(centres - half, 0, len(x)), np.clip(centres + half, 0, len(x))
+    power = (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
+    return 10 * np.log10(power + 1e-10), hop / sample_rate
+
+
+def snap_closures(audio: np.ndarray, phones: list[Phone], sample_rate: int = 16000,
+                  radius_ms: float = 40.0, which: frozenset[str] = CLOSED_PHONES) -> list[Phone]:
+    """Phones with each M, B and P's edges moved to where the sound shows the lips close and open.
+
+    An edge moves to the steepest 10 ms fall (start) or rise (end) of the pre-emphasised level
+    within ``radius_ms`` of it, when that change is at least SNAP_MIN_JUMP_DB; the neighbour
+    takes up the difference, so the phones stay contiguous (``which``: the phones to move,
+    STOP_PHONES for every closure of the tract). An edge against silence stays:
+    the mouth is at rest there either way. No phone is left shorter than SNAP_MIN_PHONE_MS.
+    """
+    out = [list(p) for p in phones]
+    if not out or radius_ms <= 0:
+        return [tuple(p) for p in out]
+    level, hop_s = _emphasised_level_db(audio, sample_rate)
+    half = max(1, int(round(SNAP_WINDOW_MS / 2 / SNAP_HOP_MS)))
+    # change[i]: level after frame i minus level before it, 10 ms apart.
+    change = np.full(len(level), 0.0)
+    if len(level) > 2 * half:
+        change[half:-half] = level[2 * half:] - level[:-2 * half]
+    keep = SNAP_MIN_PHONE_MS / 1000.0
+    radius = radius_ms / 1000.0
+
+    def steepest(lo_s: float, hi_s: float, sign: float) -> float | None:
+        i0, i1 = int(np.ceil(lo_s / hop_s)), int(np.floor(hi_s / hop_s))
+        i0, i1 = max(i0, half), min(i1, len(level) - half - 1)
+        if i1 < i0:
+            return None
+        seg = sign * change[i0:i1 + 1]
+        j = int(np.argmax(seg))
+        return (i0 + j) * hop_s if seg[j] >= SNAP_MIN_JUMP_DB else None
+
+    def silent(k: int) -> bool:
+        return split_phone(out[k][2])[0] in SILENCE
+
+    for k, (_, _, p) in enumerate(out):
+        if split_phone(p)[0] not in which:
+            continue
+        if k > 0 and not silent(k - 1):
+            lo = max(out[k][0] - radius, out[k - 1][0] + keep)
+            hi = min(out[k][0] + radius, out[k][1] - keep)
+            t = steepest(lo, hi, -1.0)
+            if t is not None:
+                out[k][0] = out[k - 1][1] = t
+        if k + 1 < len(out) and not silent(k + 1):
+            lo = max(out[k][1] - radius, out[k][0] + keep)
+            hi = min(out[k][1] + radius, out[k + 1][1] - keep)
+            t = steepest(lo, hi, +1.0)
+            if t is not None:
+                out[k][1] = out[k + 1][0] = t
+    return [tuple(p) for p in out]

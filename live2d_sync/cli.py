@@ -151,6 +151,10 @@ def cmd_train(args) -> int:
         return _fail(f"--delay-hops must be 0 or more, not {args.delay_hops}")
     if args.false_closure_weight < 0:
         return _fail(f"--false-closure-weight must be 0 or more, not {args.false_closure_weight}")
+    if args.snap_closures_ms < 0:
+        return _fail(f"--snap-closures-ms must be 0 or more, not {args.snap_closures_ms}")
+    if args.snap_all_stops and not args.snap_closures_ms:
+        return _fail("--snap-all-stops needs --snap-closures-ms (how far an edge may move)")
     if args.distill_weight is not None and not args.teacher:
         return _fail("--distill-weight needs --teacher (the model whose probabilities to learn)")
     distill = (0.7 if args.distill_weight is None else args.distill_weight) if args.teacher else 0.0
@@ -162,6 +166,7 @@ def cmd_train(args) -> int:
                       stream_start_prob=args.stream_start_prob, label_jitter_ms=args.label_jitter_ms, workers=args.workers,
                       aux_phone_weight=args.aux_phone_weight, vtlp_prob=args.vtlp_prob, mel_gap_prob=args.mel_gap_prob,
                       dropout=args.dropout, distill_weight=distill, false_closure_weight=args.false_closure_weight,
+                      snap_closures_ms=args.snap_closures_ms, snap_all_stops=args.snap_all_stops,
                       features=FeatureConfig(cmn_ms=args.cmn_ms))
     try:
         train(args.corpus, args.output, cfg, name=args.name, checkpoint=args.checkpoint, init=args.init,
@@ -348,6 +353,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--false-closure-weight", type=float, default=0.0,
                    help="weight of a loss against the closed mouth at stops, nasals and F/V "
                         "not made with the lips together (0 = off)")
+    t.add_argument("--snap-closures-ms", type=float, default=0.0, metavar="MS",
+                   help="move each M, B and P's edges, within this many ms, to where the sound shows "
+                        "the lips close and open (0 = the synthesizer's boundaries)")
+    t.add_argument("--snap-all-stops", action="store_true",
+                   help="with --snap-closures-ms, move the edges of T D K G N NG too")
     t.add_argument("--teacher", metavar="MODEL",
                    help="an ONNX model (say an ensemble, or 'shipped') whose probabilities on the same "
                         "augmented audio the model learns too (distillation)")

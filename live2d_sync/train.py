@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from . import augment as aug
+from .align import CLOSED_PHONES, STOP_PHONES, snap_closures
 from .corpus import load_utterance, read_manifest
 from .features import FeatureConfig, compute_features, hop_centres_ms
 from .model import META_PREFIX
@@ -78,6 +79,11 @@ class TrainConfig:
     # to stay unlikely (0 = off). Measured on v4's members, it made closures less likely
     # everywhere and lowered precision at the same recall (README), so it is off.
     false_closure_weight: float = 0.0
+    # Move each M, B and P's edges to where the sound shows the lips close and open, within this
+    # many ms (align.snap_closures; 0 = the synthesizer's own boundaries). The voices' databases
+    # were cut by different conventions, up to 30 ms apart at a closure's edges.
+    snap_closures_ms: float = 0.0
+    snap_all_stops: bool = False     # the tongue's closures (T D K G N NG) too, not only the lips'
     val_sentences: float = 0.04      # share of sentences held out (all their voices)
     seed: int = 0
     threads: int = 2
@@ -140,6 +146,8 @@ class _Examples:
         while t * aug.SR < target * 1.1 and len(pieces) < 4:
             d, uid = self.corpora[rng.integers(len(self.corpora))]
             audio, phones = load_utterance(d, uid)
+            if cfg.snap_closures_ms > 0:
+                phones = snap_closures(audio, phones, aug.SR, cfg.snap_closures_ms, _snapped(cfg))
             if pieces:  # a pause between sentences, as in real speech
                 gap = np.zeros(int(rng.uniform(0.05, 0.8) * aug.SR), np.float32)
                 pieces.append(gap)
@@ -230,12 +238,19 @@ def _class_weights(label_counts: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     return w / (w * freq).sum() * (freq.sum() if freq.sum() else 1)
 
 
-def _clean_set(corpora, ids, cfg: FeatureConfig, limit: int, seed: int):
+def _snapped(cfg: TrainConfig) -> frozenset[str]:
+    return STOP_PHONES if cfg.snap_all_stops else CLOSED_PHONES
+
+
+def _clean_set(corpora, ids, cfg: FeatureConfig, limit: int, seed: int, snap_ms: float = 0.0,
+               snap_which: frozenset[str] = CLOSED_PHONES):
     rng = random.Random(seed)
     picked = rng.sample(ids, min(limit, len(ids)))
     out = []
     for d, uid in picked:
         audio, phones = load_utterance(d, uid)
+        if snap_ms > 0:
+            phones = snap_closures(audio, phones, cfg.sample_rate, snap_ms, snap_which)
         f = compute_features(audio, cfg)
         out.append((f, _labels(phones, len(f), cfg)))
     return out
@@ -684,12 +699,12 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         mfcc = np.concatenate([f[:, :fc.n_mfcc] for f, _ in raw])
         cfg = replace(cfg, features=replace(fc, cmn_init=tuple(round(float(v), 4) for v in mfcc.mean(0))))
     # Normalisation statistics and class frequencies from a clean sample of the training set.
-    sample = _clean_set(corpora, corpora, cfg.features, 300, cfg.seed)
+    sample = _clean_set(corpora, corpora, cfg.features, 300, cfg.seed, cfg.snap_closures_ms, _snapped(cfg))
     allf = np.concatenate([f for f, _ in sample])
     mean, std = allf.mean(0), allf.std(0) + 1e-3
     counts = np.bincount(np.concatenate([y for _, y in sample]), minlength=N_JOINT).astype(float)
     weights = _class_weights(counts, cfg)
-    val = _clean_set(val_ids or corpora, val_ids or corpora, cfg.features, 200, cfg.seed + 1)
+    val = _clean_set(val_ids or corpora, val_ids or corpora, cfg.features, 200, cfg.seed + 1, cfg.snap_closures_ms, _snapped(cfg))
 
     model = _torch_model(cfg, mean, std)
     previous = None
@@ -755,6 +770,9 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
     report = dict(corpus=[str(c) for c in corpus_dirs], hours=round(hours, 2), utterances=len(corpora),
                   epochs=cfg.epochs, steps=total_steps, wall_s=round(elapsed), final=best, history=history,
                   created=time.strftime("%Y-%m-%d"), init=str(init) if init else None,
+                  # Every training setting, so the model says how it was made (the features
+                  # have their own entry, which inference reads).
+                  settings={k: v for k, v in asdict(cfg).items() if k != "features"},
                   previous=previous)
     if teacher_model is not None:
         report["teacher"] = {"model": str(teacher), "name": teacher_model.info.name,

@@ -177,13 +177,20 @@ def test_combining_models_needs_two(tmp_path):
         assert r.returncode != 0 and "at least two" in r.stderr
 
 
-@pytest.mark.parametrize("flag", ["--delay-hops", "--false-closure-weight"])
+@pytest.mark.parametrize("flag", ["--delay-hops", "--false-closure-weight", "--snap-closures-ms"])
 def test_train_refuses_a_negative_setting(tmp_path, flag):
     """`train --delay-hops -1` (or a negative loss weight) names the flag and stops before reading any corpus."""
     pytest.importorskip("torch", reason="training needs the 'train' extra")
     r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", flag, "-1")
     assert r.returncode != 0 and flag in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_train_refuses_snap_all_stops_without_a_radius(tmp_path):
+    """`train --snap-all-stops` alone would change nothing, so it is refused, naming what it needs."""
+    pytest.importorskip("torch", reason="training needs the 'train' extra")
+    r = run("train", tmp_path / "no-corpus", "-o", tmp_path / "x.onnx", "--snap-all-stops")
+    assert r.returncode != 0 and "--snap-closures-ms" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_train_names_a_missing_corpus_or_start(tmp_path):

@@ -59,6 +59,8 @@ def test_train_export_and_run(tiny_corpus, tmp_path):
     m = VisemeModel(out)
     assert m.info.name == "tiny" and m.info.delay_hops == 3 and m.info.hidden_size == 16
     assert m.info.training["utterances"] > 0
+    # The settings it was trained with travel with it.
+    assert m.info.training["settings"]["delay_hops"] == 3 and m.info.training["settings"]["seq_hops"] == 200
     ls = LipSync(model=m)
     assert ls.lookahead_ms == pytest.approx(12.5 + 20 + 30 + 20)
     frames = ls.push(np.random.default_rng(0).normal(0, 0.1, 16000).astype(np.float32)) + ls.flush()
@@ -423,3 +425,23 @@ def test_false_closure_weight_makes_closures_unlikely_at_stops(two_tiny_models, 
             ps.append(p[np.isin(y[:len(p)], CONFUSABLE_WITH_CLOSED)])
         at_stops[path] = float(np.concatenate(ps).mean())
     assert at_stops[weighted] < 0.9 * at_stops[plain]
+
+
+def test_snapped_training_labels_are_the_snapped_phones(tiny_corpus):
+    """With --snap-closures-ms, training and validation labels come from the snapped phones, not the voice's own."""
+    from live2d_sync.align import snap_closures
+    from live2d_sync.corpus import load_utterance
+    from live2d_sync.features import FeatureConfig
+    from live2d_sync.train import _clean_set, _labels
+
+    fc = FeatureConfig()
+    changed = 0
+    for r in read_manifest(tiny_corpus):
+        u = (tiny_corpus, r["id"])
+        audio, phones = load_utterance(*u)
+        (f, exact), = _clean_set([u], [u], fc, 1, 0)
+        (_, snapped), = _clean_set([u], [u], fc, 1, 0, snap_ms=40)
+        assert np.array_equal(exact, _labels(phones, len(f), fc))
+        assert np.array_equal(snapped, _labels(snap_closures(audio, phones, 16000, 40), len(f), fc))
+        changed += int(not np.array_equal(exact, snapped))
+    assert changed >= len(read_manifest(tiny_corpus)) // 2
