@@ -8,8 +8,8 @@ the labelled one it is matched to. Used to label recordings nobody aligned, such
 reading the prompts in their own voice, from a synthetic rendition with exact timings.
 
 A synthesizer's timings are exact for its own segmentation, but each voice's database was cut
-by its own conventions: measured on the corpora (medians), a diphone voice's P begins 10-16 ms
-before the sound stops and ends 15-20 ms after the burst, a statistical voice's B begins 22 ms
+by its own conventions: measured on the corpora (medians), a diphone voice's P begins 5-16 ms
+before the sound stops and ends 12-21 ms after the burst, a statistical voice's B begins 22 ms
 early, and the neural voice's P 8 ms late. The lips close when the sound stops and open at the burst,
 so :func:`snap_closures` moves each closed-mouth phone's edges to those moments when the audio
 shows them clearly, and every voice teaches the same closure.
@@ -155,6 +155,7 @@ def _emphasised_level_db(audio: np.ndarray, sample_rate: int) -> tuple[np.ndarra
     ``i * hop``; the second value is the hop in seconds.
     """
     x = np.asarray(audio, np.float64)
+    # The features' coefficient; any near 1 would do, as only changes of level are compared.
     x = np.concatenate([x[:1], x[1:] - 0.97 * x[:-1]]) if len(x) else x
     hop = max(1, int(round(sample_rate * SNAP_HOP_MS / 1000)))
     half = max(1, int(round(sample_rate * SNAP_WINDOW_MS / 2000)))
