@@ -146,8 +146,7 @@ class _Examples:
         while t * aug.SR < target * 1.1 and len(pieces) < 4:
             d, uid = self.corpora[rng.integers(len(self.corpora))]
             audio, phones = load_utterance(d, uid)
-            if cfg.snap_closures_ms > 0:
-                phones = snap_closures(audio, phones, aug.SR, cfg.snap_closures_ms, _snapped(cfg))
+            phones = _label_phones(audio, phones, cfg)
             if pieces:  # a pause between sentences, as in real speech
                 gap = np.zeros(int(rng.uniform(0.05, 0.8) * aug.SR), np.float32)
                 pieces.append(gap)
@@ -238,19 +237,25 @@ def _class_weights(label_counts: np.ndarray, cfg: TrainConfig) -> np.ndarray:
     return w / (w * freq).sum() * (freq.sum() if freq.sum() else 1)
 
 
-def _snapped(cfg: TrainConfig) -> frozenset[str]:
-    return STOP_PHONES if cfg.snap_all_stops else CLOSED_PHONES
+def _label_phones(audio: np.ndarray, phones, cfg: TrainConfig):
+    """The phones an utterance's labels are read from: the voice's own, or snapped to the sound."""
+    if cfg.snap_closures_ms <= 0:
+        return phones
+    which = STOP_PHONES if cfg.snap_all_stops else CLOSED_PHONES
+    return snap_closures(audio, phones, aug.SR, cfg.snap_closures_ms, which)
 
 
-def _clean_set(corpora, ids, cfg: FeatureConfig, limit: int, seed: int, snap_ms: float = 0.0,
-               snap_which: frozenset[str] = CLOSED_PHONES):
+def _clean_set(corpora, ids, cfg: FeatureConfig, limit: int, seed: int,
+               labels_from: TrainConfig | None = None):
+    """Un-augmented (features, labels) of ``limit`` utterances, labelled as ``labels_from`` trains
+    (by default from the voices' own phones)."""
     rng = random.Random(seed)
     picked = rng.sample(ids, min(limit, len(ids)))
     out = []
     for d, uid in picked:
         audio, phones = load_utterance(d, uid)
-        if snap_ms > 0:
-            phones = snap_closures(audio, phones, cfg.sample_rate, snap_ms, snap_which)
+        if labels_from is not None:
+            phones = _label_phones(audio, phones, labels_from)
         f = compute_features(audio, cfg)
         out.append((f, _labels(phones, len(f), cfg)))
     return out
@@ -699,12 +704,12 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
         mfcc = np.concatenate([f[:, :fc.n_mfcc] for f, _ in raw])
         cfg = replace(cfg, features=replace(fc, cmn_init=tuple(round(float(v), 4) for v in mfcc.mean(0))))
     # Normalisation statistics and class frequencies from a clean sample of the training set.
-    sample = _clean_set(corpora, corpora, cfg.features, 300, cfg.seed, cfg.snap_closures_ms, _snapped(cfg))
+    sample = _clean_set(corpora, corpora, cfg.features, 300, cfg.seed, cfg)
     allf = np.concatenate([f for f, _ in sample])
     mean, std = allf.mean(0), allf.std(0) + 1e-3
     counts = np.bincount(np.concatenate([y for _, y in sample]), minlength=N_JOINT).astype(float)
     weights = _class_weights(counts, cfg)
-    val = _clean_set(val_ids or corpora, val_ids or corpora, cfg.features, 200, cfg.seed + 1, cfg.snap_closures_ms, _snapped(cfg))
+    val = _clean_set(val_ids or corpora, val_ids or corpora, cfg.features, 200, cfg.seed + 1, cfg)
 
     model = _torch_model(cfg, mean, std)
     previous = None

@@ -440,7 +440,7 @@ def test_snapped_training_labels_are_the_snapped_phones(tiny_corpus):
         u = (tiny_corpus, r["id"])
         audio, phones = load_utterance(*u)
         (f, exact), = _clean_set([u], [u], fc, 1, 0)
-        (_, snapped), = _clean_set([u], [u], fc, 1, 0, snap_ms=40)
+        (_, snapped), = _clean_set([u], [u], fc, 1, 0, TrainConfig(snap_closures_ms=40))
         assert np.array_equal(exact, _labels(phones, len(f), fc))
         assert np.array_equal(snapped, _labels(snap_closures(audio, phones, 16000, 40), len(f), fc))
         changed += int(not np.array_equal(exact, snapped))
