@@ -34,6 +34,12 @@ def _timeline(args):
         cfg = replace(cfg, noise_filter=False)
     if getattr(args, "no_rest_on_silence", False):
         cfg = replace(cfg, rest_on_silence=False)
+    if getattr(args, "no_lift_quiet_voices", False):
+        cfg = replace(cfg, lift_quiet_voices=False)
+    if getattr(args, "silence_below_voice_db", None) is not None:
+        if args.silence_below_voice_db < 0:
+            raise SystemExit("live2d-sync: error: --silence-below-voice-db must be 0 (off) or more")
+        cfg = replace(cfg, silence_below_voice_db=args.silence_below_voice_db)
     if getattr(args, "closed_gain", None) is not None:
         if args.closed_gain <= 0:
             raise SystemExit("live2d-sync: error: --closed-gain must be above 0")
@@ -47,6 +53,11 @@ def _add_timeline_options(p) -> None:
                    help="shortest time a shape is shown (default 50; 0 turns the hold off; the paper's is 83)")
     g.add_argument("--no-noise-filter", action="store_true", help="take every per-hop change of shape")
     g.add_argument("--no-rest-on-silence", action="store_true", help="let the model decide in silence too")
+    g.add_argument("--silence-below-voice-db", type=int, default=None, metavar="DB",
+                   help="where a voice was heard in the last 3 s, silence is also this far under its loudest "
+                        "moment, so a quiet recording keeps its closures (default 55; 0: only the fixed -65 dBFS)")
+    g.add_argument("--no-lift-quiet-voices", action="store_true",
+                   help="do not raise a quiet voice's level to one the model trained at")
     g.add_argument("--closed-gain", type=float, default=None,
                    help="scale the closed mouth's probability: above 1 finds more closures and more false "
                         "ones (default: the factor stored with the model)")

@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
-from .features import LOG_ENERGY_INDEX, FeatureStream
+from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream
 from .model import VisemeModel, load_model
-from .timeline import MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig
+from .timeline import (DB_PER_LOG, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig,
+                       VoiceLevel, silence_level, window_extremes)
 from .visemes import CANONICAL, CLOSED, MOUTH_SETS, joint_to_set_matrix, n_output_frames
 
 SUPPORTED_FPS = (12, 24, 30, 60)
@@ -33,11 +34,6 @@ NOISE_FLOOR_WINDOW_MS = 3000
 # Hops this close to the floor are the room, not the voice: the levels of steady noise scatter
 # by a few dB above their quietest hop.
 NOISE_MARGIN_DB = 4.0
-# A voice is at least this much louder than its room. The peak never counts as lower: without
-# it, in a pause of 10-20 s the decaying peak sank to the room's level and the noise alone opened
-# the mouth all the way (intensity 1.0 in silence).
-VOICE_OVER_FLOOR_DB = 20.0
-_DB_PER_LOG = 10.0 / np.log(10.0)   # log-energy (natural log of power) -> dB
 # After this long below the silence level the LSTM starts afresh, as a new stream does (the
 # model trains on stream starts in silence, so a fresh state there is one it knows), and
 # cutting a file at its pauses lets the offline path run the pieces side by side through the
@@ -51,6 +47,46 @@ BATCH_ROWS = 16
 # Steps per model call in the fast path: longer calls cost no less per step, and ONNX Runtime
 # keeps memory for the largest call it has seen (16 rows x 512 steps of outputs: a few MB).
 CALL_STEPS = 512
+
+
+# Quiet voices are lifted until the loudest hop of their last few seconds reaches this level
+# (dBFS of a 25 ms window's RMS after pre-emphasis). The model trained on voices peaking at
+# about -46 to -16 (the voices' own levels, about -22, and gains of -24 to +6 dB). Lifted to
+# -30, the real clips recorded 20 dB quieter kept 65.7 % of their closures within a frame,
+# against 63.2 lifted to -25 or -20 (README: post-processing). Those clips' voices peak at -10
+# to -34 at their own level, so few of their hops are lifted.
+QUIET_VOICE_DBFS = -30.0
+# At most this much: past it the recording's own noise (16-bit quantisation alone at -96 dBFS)
+# would be lifted into the range of speech.
+MAX_LIFT_DB = 30.0
+
+
+def lift_quiet_voice(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """Raises a quiet voice's two level-dependent features to a level the model knows.
+
+    (n, dim) feature frames and (n,) the loudest and quietest log-energy of each frame's
+    window (:class:`~live2d_sync.timeline.VoiceLevel`) -> (n, dim): ``feats`` itself when
+    nothing is lifted, else a new array. A gain on the audio adds its dB to every log-mel band,
+    so to the log-energy and (times sqrt(n_mels), the orthonormal DCT's first row) to c0, and
+    leaves the other cepstra and every delta as they were: this adds exactly that, without a
+    second pass over the audio. The gain is
+    ``QUIET_VOICE_DBFS`` minus the window's loudest hop, between 0 and ``MAX_LIFT_DB``, and only
+    where the window holds a voice (its loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest):
+    a room with no one speaking is left as it is. With mean normalisation (``cmn_ms``) c0 no
+    longer carries the level, and only the log-energy moves.
+    """
+    peak_dbfs = peak * DB_PER_LOG - 10.0 * np.log10(cfg.win)   # the log of a window's summed squares -> dBFS
+    if peak_dbfs.min(initial=np.inf) >= QUIET_VOICE_DBFS:         # a voice at its normal level: the usual case
+        return feats
+    voice = (peak - floor) * DB_PER_LOG >= VOICE_OVER_FLOOR_DB
+    lift_db = np.where(voice, np.clip(QUIET_VOICE_DBFS - peak_dbfs, 0.0, MAX_LIFT_DB), 0.0)
+    out = feats.copy()
+    if lift_db.any():
+        lift = lift_db / DB_PER_LOG
+        out[:, LOG_ENERGY_INDEX] += lift.astype(np.float32)
+        if not cfg.cmn_ms:
+            out[:, 0] += (np.sqrt(cfg.n_mels) * lift).astype(np.float32)
+    return out
 
 
 @dataclass(frozen=True)
@@ -134,7 +170,10 @@ class LipSync:
         self._closed_gain = info.closed_gain if timeline.closed_gain is None else timeline.closed_gain
         self._reset_hops = STATE_RESET_QUIET_MS // info.features.hop_ms
         self._floor_hops = NOISE_FLOOR_WINDOW_MS // info.features.hop_ms
-        self._quiet_level = timeline.silence_log_energy
+        # The voice's and the room's level, read once per hop for what depends on them: the
+        # silence that the rest pass and the pause resets share (so a quiet voice's closures cut
+        # neither its mouth nor its LSTM state) and the quiet-voice lift.
+        self._voice = VoiceLevel(timeline.voice_window_ms // info.features.hop_ms)
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
         self._features = FeatureStream(info.features)
         self._rest = RestOnSilence(timeline)
@@ -157,6 +196,8 @@ class LipSync:
         """Forget the stream: the next push starts a new one at time 0."""
         self._resampler.reset()
         self._features.reset()
+        self._voice.reset()
+        self._rest.reset()
         self._filter.reset()
         self._hold.reset()
         self._state = self.model.initial_state(1)
@@ -164,7 +205,9 @@ class LipSync:
         self._samples_in = 0          # at the input rate
         self._samples_model = 0       # at the model rate
         self._steps = 0               # feature frames through the model
-        self._energy: list[np.ndarray] = []   # log-energy of hops awaiting their prediction
+        # Log-energy and silence of the hops cut into pieces but not yet given their prediction.
+        self._energy: list[np.ndarray] = []
+        self._silent: list[np.ndarray] = []
         self._energy_start = 0
         self._hop_probs: list[np.ndarray] = []  # canonical probabilities of hops not yet final
         self._hop_energy: list[np.ndarray] = []
@@ -178,15 +221,14 @@ class LipSync:
         # dB of the hops before the next one; until a window has passed, the floor is the quietest
         # hop so far (a fixed stand-in such as the silence level let a noisy room's first 3 s read
         # as a voice: 0.85-0.9 open at -50 dBFS).
-        self._floor_hist = np.full(self._floor_hops - 1, np.inf)
+        self._floor_hist = np.full(self._floor_hops - 1, np.nan)
         self._finished = False
 
     # --- hop level -------------------------------------------------------------------------
 
-    def _reset_points(self, feats: np.ndarray) -> list[int]:
-        """Offsets in ``feats`` before which the LSTM state is reset: once per pause, when it
-        has lasted ``STATE_RESET_QUIET_MS``. Advances the pause count, so call it once per frame."""
-        quiet = feats[:, LOG_ENERGY_INDEX] < self._quiet_level
+    def _reset_points(self, quiet: np.ndarray) -> list[int]:
+        """(n,) whether each new frame is silent -> offsets before which the LSTM state is
+        reset: once per pause, when it has lasted ``STATE_RESET_QUIET_MS``."""
         n = len(quiet)
         if not n:
             return []
@@ -199,8 +241,17 @@ class LipSync:
         return [int(i) for i in np.flatnonzero(run_before[:n] == self._reset_hops)]
 
     def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool]]:
-        """Feature frames cut at the reset points: [(frames, starts after a reset)]."""
-        bounds = [0] + self._reset_points(feats) + [len(feats)]
+        """New feature frames -> the model's input, cut at the reset points: [(frames, starts
+        after a reset)]. Reads the frames' level and silence for the hops they describe, so
+        every frame passes here once, in order, before its prediction is used."""
+        energy = feats[:, LOG_ENERGY_INDEX].astype(np.float64)
+        peak, floor = self._voice(energy)
+        silent = energy < silence_level(peak, floor, self.timeline)
+        self._energy.append(energy)
+        self._silent.append(silent)
+        if self.timeline.lift_quiet_voices:
+            feats = lift_quiet_voice(feats, peak, floor, self.features_cfg)
+        bounds = [0] + self._reset_points(silent) + [len(feats)]
         return [(feats[a:b], k > 0) for k, (a, b) in enumerate(zip(bounds, bounds[1:]))]
 
     def _run_model(self, feats: np.ndarray) -> np.ndarray:
@@ -233,20 +284,20 @@ class LipSync:
             return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros(0)
         if probs is None:
             probs = self._run_model(feats)
-        energy = np.concatenate(self._energy + [feats[:, LOG_ENERGY_INDEX].astype(np.float64)])
         first = self._steps
         self._steps += len(feats)
         # Step s describes hop s - d; steps before d describe nothing.
         skip = max(0, d - first)
         probs = probs[skip:]
         n = len(probs)
+        energy, silent = np.concatenate(self._energy), np.concatenate(self._silent)
         hop_energy = energy[:n]
-        self._energy = [energy[n:]]
+        self._energy, self._silent = [energy[n:]], [silent[n:]]
         set_probs = probs @ self._to_set
         if self._closed_gain != 1.0:
             set_probs[:, self._closed_index] *= self._closed_gain
         labels = set_probs.argmax(axis=1)
-        labels = self._rest(labels, hop_energy)
+        labels = self._rest(labels, silent[:n])
         return labels, (probs @ self._to_canon).astype(np.float32), hop_energy
 
     def _finalize_hops(self, labels, probs, energy, final: bool) -> None:
@@ -270,7 +321,7 @@ class LipSync:
     # --- frame level -----------------------------------------------------------------------
 
     def _intensity(self, log_energy: np.ndarray) -> np.ndarray:
-        db = log_energy * _DB_PER_LOG
+        db = log_energy * DB_PER_LOG
         if not len(db):
             return np.zeros(0, np.float32)
         decay = PEAK_DECAY_DB_PER_S * self.features_cfg.hop_ms / 1000.0
@@ -286,6 +337,9 @@ class LipSync:
             peaks = list(itertools.accumulate(db.tolist(), step, initial=self._peak_db))[1:]
         self._peak_db = peaks[-1]
         floor = self._noise_floor(db)
+        # The peak never counts as lower than a voice over the room (VOICE_OVER_FLOOR_DB): without
+        # it, in a pause of 10-20 s the decaying peak sank to the room's level and the noise
+        # alone opened the mouth all the way (intensity 1.0 in silence).
         peak = np.maximum(np.array(peaks), floor + VOICE_OVER_FLOOR_DB)
         # Fully shut at the range's bottom or just over the room's noise, whichever is higher.
         bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
@@ -293,12 +347,9 @@ class LipSync:
 
     def _noise_floor(self, db: np.ndarray) -> np.ndarray:
         """(n,) dB of new hops -> (n,) the quietest hop of the window ending at each."""
-        w = self._floor_hops
         ext = np.concatenate([self._floor_hist, db])
-        self._floor_hist = ext[len(ext) - (w - 1):]
-        if len(db) <= 8:  # a stream's push of a hop or two: the windowed view cost 50 us more a push
-            return np.array([ext[i:i + w].min() for i in range(len(db))])
-        return np.lib.stride_tricks.sliding_window_view(ext, w).min(axis=1)
+        self._floor_hist = ext[len(db):]
+        return window_extremes(ext, self._floor_hops, np.fmin)
 
     def _hop_of(self, k: np.ndarray | int):
         """The hop an output frame shows: the one its centre falls in."""

@@ -4,7 +4,8 @@ Each pass is a small stateful object with ``reset()``, fed values in order and e
 values, so a live stream and a file run them identically. Every threshold says why it is what
 it is. The passes, in order:
 
-1. :class:`RestOnSilence` (hops): below the noise floor the mouth rests, whatever the model says.
+1. :class:`RestOnSilence` (hops): in silence the mouth rests, whatever the model says
+   (:func:`silence_level` says what counts as silence, for loud and quiet voices alike).
 2. :class:`NoiseFilter` (hops): a new shape is taken only once it has held for a few hops.
 3. :class:`MinimumHold` (output frames): a shape, once shown, stays for a minimum time.
 
@@ -18,6 +19,11 @@ import numpy as np
 
 # The rest mouth is index 0 of every mouth set (Neutral, X, rest).
 REST_CLASS = 0
+# dB per unit of a log-energy (the natural log of a power).
+DB_PER_LOG = 10.0 / np.log(10.0)
+# A voice is at least this much louder than its room: a window whose loudest hop is less than
+# this over its quietest holds no voice, only the room.
+VOICE_OVER_FLOOR_DB = 20.0
 # The noise filter decides fewer pending hops than this in a loop (a live stream's few per
 # push: the array form's dozen numpy calls cost 15 us there), more with arrays (a file's
 # blocks: the loop was the slowest pass of an export).
@@ -30,8 +36,26 @@ class TimelineConfig:
     # Frame energy below this (log of the summed squared samples of a 25 ms window, after
     # pre-emphasis) is below any voice: -65 dBFS RMS is quieter than breath noise on a close mic
     # and louder than digital silence, so only true silence and very quiet rooms fall under it.
-    # At -60 it scored lower on real speech on every measure (README: post-processing).
+    # At -60 it scored lower on real speech on every measure, before silence was also read
+    # against the voice (below); now the two read within 0.1 (README: post-processing).
     silence_log_energy: float = float(np.log(400 * (10 ** (-65 / 20)) ** 2))
+    # A quiet voice's silence is quieter still. Recorded 20 dB under the level of the real
+    # clips the defaults were read on (a mic with its gain low, a quiet voice line), a voice's
+    # closures and weak consonants fall under the fixed level, and the mouth lost more than
+    # half of its closures (closed R±1 29.5 % against 66.1; 30 dB under, 0.8 %). So where the
+    # last ``voice_window_ms`` held a voice, a hop is silence only when it is also this far
+    # under that voice's loudest hop. For the real clips' voices (loudest hops at -15 to -20
+    # dBFS) that is -70 to -75 dBFS in speech, near the fixed level, and their scores move by
+    # 0.1 point; at 45 dB a voice 20 dB quieter kept fewer closures (R±1 58.5 % against 60.4,
+    # read with this pass alone), 55 and 65 read alike (README: post-processing). 0 keeps the
+    # fixed level alone.
+    silence_below_voice_db: int = 55
+    # Long enough to hold a phrase's loudest syllable through its closures and pauses, short
+    # enough that after a few seconds of silence the fixed level alone decides again.
+    voice_window_ms: int = 3000
+    # Before the model: raise a quiet voice's level-dependent features to a level it trained at
+    # (lipsync.lift_quiet_voice). Not a timeline pass, but switched with them.
+    lift_quiet_voices: bool = True
     # Scales the closed mouth's probability before the per-hop decision, trading closure
     # recall against false closures. None: the factor stored with the model (measured for it).
     closed_gain: float | None = None
@@ -60,18 +84,74 @@ class TimelineConfig:
         return max(1, round(self.min_hold_ms * fps / 1000)) if self.min_hold else 1
 
 
+def window_extremes(values: np.ndarray, w: int, fn: np.ufunc) -> np.ndarray:
+    """``fn`` (``np.fmax`` or ``np.fmin``) of each run of ``w`` consecutive values:
+    (m,) -> (m - w + 1,). NaN counts as no value, as in a history not filled yet.
+
+    Van Herk / Gil-Werman: a prefix and a suffix pass over blocks of ``w``, so about 3
+    comparisons per value whatever ``w`` is, where a (m, w) window view makes ``w``. Exact:
+    only comparisons, so any chunking gives the same values.
+    """
+    n = len(values) - w + 1
+    if n <= 8:  # a stream's push of a hop or two
+        return np.array([fn.reduce(values[i:i + w]) for i in range(max(n, 0))])
+    blocks = np.concatenate([values, np.full(-len(values) % w, np.nan)]).reshape(-1, w)
+    prefix = fn.accumulate(blocks, axis=1).ravel()
+    suffix = fn.accumulate(blocks[:, ::-1], axis=1)[:, ::-1].ravel()
+    return fn(suffix[:n], prefix[w - 1:w - 1 + n])
+
+
+class VoiceLevel:
+    """Per hop, the loudest and the quietest log-energy of the ``window_hops`` hops ending there
+    (of the stream so far, before that many): the voice's level and the room's. Causal, with
+    ``reset()``: chunking changes no value."""
+
+    def __init__(self, window_hops: int):
+        self.window_hops = max(1, window_hops)
+        self.reset()
+
+    def reset(self) -> None:
+        self._hist = np.full(self.window_hops - 1, np.nan)   # the hops before the next one
+
+    def __call__(self, log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) log-energy -> (peak (n,), floor (n,))."""
+        e = np.asarray(log_energy, dtype=np.float64)
+        w = self.window_hops
+        ext = np.concatenate([self._hist, e])
+        self._hist = ext[len(e):]
+        if len(e) <= 8:  # one pass over each window for both, as a stream's pushes need
+            windows = [ext[i:i + w] for i in range(len(e))]
+            return (np.array([np.fmax.reduce(v) for v in windows]),
+                    np.array([np.fmin.reduce(v) for v in windows]))
+        return window_extremes(ext, w, np.fmax), window_extremes(ext, w, np.fmin)
+
+
+def silence_level(peak: np.ndarray, floor: np.ndarray, cfg: TimelineConfig) -> np.ndarray:
+    """(n,) loudest and quietest log-energy of each hop's window (:class:`VoiceLevel`) -> (n,)
+    the log-energy under which that hop is silence: the fixed level, or lower where the window
+    held a voice (its loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest) that was quiet
+    (see ``TimelineConfig.silence_below_voice_db``)."""
+    fixed = np.full(len(peak), cfg.silence_log_energy)
+    if cfg.silence_below_voice_db <= 0:
+        return fixed
+    voice = (peak - floor) * DB_PER_LOG >= VOICE_OVER_FLOOR_DB
+    return np.where(voice, np.minimum(fixed, peak - cfg.silence_below_voice_db / DB_PER_LOG), fixed)
+
+
 class RestOnSilence:
+    """Silent hops (under :func:`silence_level`) show the rest mouth, whatever the model said."""
+
     def __init__(self, cfg: TimelineConfig):
         self.cfg = cfg
 
     def reset(self) -> None:
         pass
 
-    def __call__(self, labels: np.ndarray, log_energy: np.ndarray) -> np.ndarray:
+    def __call__(self, labels: np.ndarray, silent: np.ndarray) -> np.ndarray:
         if not self.cfg.rest_on_silence:
             return labels
         out = labels.copy()
-        out[log_energy < self.cfg.silence_log_energy] = REST_CLASS
+        out[silent] = REST_CLASS
         return out
 
 

@@ -156,6 +156,32 @@ def test_timeline_passes_are_switchable(tmp_path, speech_wav):
     assert changes("--min-hold-ms", "125") <= default
 
 
+def test_quiet_voice_flags(tmp_path, speech_wav):
+    """A recording 30 dB under its normal level keeps its closures by default; with
+    --silence-below-voice-db 0 and --no-lift-quiet-voices (the engine before them) the mouth rests
+    through much of the speech and loses them; a negative level is refused."""
+    import soundfile as sf
+
+    from live2d_sync.audio import load_audio
+
+    quiet = tmp_path / "quiet.wav"
+    sf.write(quiet, load_audio(speech_wav) * 10 ** (-30 / 20), 16000, subtype="PCM_16")
+
+    def seconds(*opts):
+        out = tmp_path / "q.json"
+        r = run("export", quiet, "-o", out, "-q", "--mouth-set", "rhubarb", *opts)
+        assert r.returncode == 0, r.stderr
+        cues = json.loads(out.read_text())["mouthCues"]
+        return {v: sum(c["end"] - c["start"] for c in cues if c["value"] == v) for v in ("A", "X")}
+
+    default = seconds()
+    before = seconds("--silence-below-voice-db", "0", "--no-lift-quiet-voices")
+    assert default["A"] > 0.1 and before["A"] < default["A"] / 2
+    assert before["X"] > 3 * default["X"]
+    r = run("export", quiet, "-o", tmp_path / "x.json", "--silence-below-voice-db", "-5")
+    assert r.returncode != 0 and "--silence-below-voice-db" in r.stderr
+
+
 def test_closure_factor_flag(tmp_path, speech_wav):
     """--closed-gain above 1 closes the mouth more often; a factor of 0 or less is refused."""
     def closed(*opts):

@@ -4,7 +4,8 @@ import soxr
 from hypothesis import given, settings, strategies as st
 
 from live2d_sync.lipsync import LipSync, track_file, track_samples
-from live2d_sync.visemes import CANONICAL, n_output_frames
+from live2d_sync.timeline import TimelineConfig
+from live2d_sync.visemes import CANONICAL, CLOSED, MOUTH_SETS, n_output_frames
 
 
 def stream(audio, sizes, **kw):
@@ -189,11 +190,77 @@ def test_a_long_pause_makes_the_model_forget_what_came_before(speech_16k):
     assert not np.array_equal(t1.probabilities[:first], t2.probabilities[:first])
 
 
+def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
+    """The same speech 20 to 40 dB quieter (a mic with its gain low) shows the same mouths, its
+    closures included: silence is read against the voice, not only against a fixed level, and
+    the voice is lifted to a level the model knows."""
+    loud = track_samples(speech_16k, 16000, 24, "rhubarb").viseme
+    closed = MOUTH_SETS["rhubarb"].index(CLOSED["rhubarb"])
+    assert (loud == closed).sum() >= 3
+    for db in (-20, -30, -40):
+        quiet = track_samples(speech_16k * np.float32(10 ** (db / 20)), 16000, 24, "rhubarb").viseme
+        assert np.mean(quiet == loud) >= 0.9, db
+        assert abs(int((quiet == closed).sum()) - int((loud == closed).sum())) <= 1, db
+    # With the fixed level alone and no lift (the engine before them), 30 dB under, the mouth
+    # rests through most of the speech.
+    fixed = TimelineConfig(silence_below_voice_db=0, lift_quiet_voices=False)
+    quiet = track_samples(speech_16k * np.float32(10 ** (-30 / 20)), 16000, 24, "rhubarb", timeline=fixed).viseme
+    assert np.mean(quiet == loud) < 0.6
+
+
+def test_a_gain_moves_only_the_log_energy_and_c0_as_the_lift_does(speech_16k):
+    """What QuietVoiceLift adds is what amplifying the audio does to the features: its dB on the
+    log-energy, sqrt(n_mels) times that on c0, nothing on the other cepstra or the deltas."""
+    from live2d_sync.features import LOG_ENERGY_INDEX, FeatureConfig, compute_features
+
+    cfg = FeatureConfig()
+    x = speech_16k[:16000] * np.float32(10 ** (-40 / 20))
+    a, b = compute_features(x, cfg), compute_features(x * np.float32(10.0), cfg)   # +20 dB
+    step = 2 * np.log(10.0)
+    assert np.allclose(b[:, LOG_ENERGY_INDEX] - a[:, LOG_ENERGY_INDEX], step, atol=1e-3)
+    assert np.allclose(b[:, 0] - a[:, 0], np.sqrt(cfg.n_mels) * step, atol=1e-2)
+    rest = [i for i in range(cfg.dim) if i not in (0, LOG_ENERGY_INDEX)]
+    assert np.allclose(b[:, rest], a[:, rest], atol=1e-3)
+
+
+def test_quiet_voice_lift_raises_only_a_quiet_voice():
+    """A voice peaking at -50 dBFS is lifted by 20 dB (to -30) on its log-energy and c0 only; a
+    voice at -15 dBFS and a room with no voice in it are left as they are."""
+    from live2d_sync.features import LOG_ENERGY_INDEX, FeatureConfig
+    from live2d_sync.lipsync import MAX_LIFT_DB, QUIET_VOICE_DBFS, lift_quiet_voice
+    from live2d_sync.timeline import VoiceLevel
+
+    cfg = FeatureConfig()
+    rng = np.random.default_rng(3)
+
+    def frames(dbfs):
+        f = rng.standard_normal((len(dbfs), cfg.dim)).astype(np.float32)
+        f[:, LOG_ENERGY_INDEX] = np.log(cfg.win * (10 ** (np.asarray(dbfs) / 20)) ** 2)
+        return f
+
+    def lift(f):
+        return lift_quiet_voice(f, *VoiceLevel(300)(f[:, LOG_ENERGY_INDEX]), cfg)
+
+    room = frames(np.full(300, -85.0) + rng.normal(0, 2, 300))
+    assert np.array_equal(lift(room), room)
+    quiet = frames(np.tile([-50.0, -70.0, -90.0, -60.0], 100))
+    lifted = lift(quiet)
+    gain = (lifted[:, LOG_ENERGY_INDEX] - quiet[:, LOG_ENERGY_INDEX]) * 10 / np.log(10)
+    # From the hop where the window has heard the voice 20 dB over its quietest hop (the third).
+    assert np.all(gain[:2] == 0) and QUIET_VOICE_DBFS + 50 <= MAX_LIFT_DB
+    assert np.allclose(gain[2:], QUIET_VOICE_DBFS + 50, atol=1e-3)
+    assert np.allclose(lifted[:, 0] - quiet[:, 0], np.sqrt(cfg.n_mels) * gain * np.log(10) / 10, atol=1e-3)
+    others = [i for i in range(cfg.dim) if i not in (0, LOG_ENERGY_INDEX)]
+    assert np.array_equal(lifted[:, others], quiet[:, others])
+    loud = frames(np.tile([-15.0, -40.0, -70.0, -30.0], 100))
+    assert np.array_equal(lift(loud), loud)
+
+
 def test_intensity_follows_the_decaying_peak_in_any_chunking():
     """Mouth opening: each hop's level between the room's noise floor (the quietest hop of the
     last 3 s) and a peak that decays by a fixed step per hop, the same hop by hop as in blocks."""
-    from live2d_sync.lipsync import (_DB_PER_LOG, INTENSITY_RANGE_DB, NOISE_FLOOR_WINDOW_MS, NOISE_MARGIN_DB,
-                                     PEAK_DECAY_DB_PER_S, VOICE_OVER_FLOOR_DB)
+    from live2d_sync.lipsync import INTENSITY_RANGE_DB, NOISE_FLOOR_WINDOW_MS, NOISE_MARGIN_DB, PEAK_DECAY_DB_PER_S
+    from live2d_sync.timeline import DB_PER_LOG, VOICE_OVER_FLOOR_DB
 
     rng = np.random.default_rng(2)
     # Speech-like levels with a quiet stretch, so the floor both falls and rises.
@@ -203,7 +270,7 @@ def test_intensity_follows_the_decaying_peak_in_any_chunking():
     ls = LipSync()
     history = [float("inf")] * (w - 1)
     want, peak = [], None
-    for v in (log_energy * _DB_PER_LOG).tolist():
+    for v in (log_energy * DB_PER_LOG).tolist():
         peak = v if peak is None else max(v, peak - decay)
         history.append(v)
         floor = min(history[-w:])

@@ -68,3 +68,64 @@ def test_noise_filter_drops_flicker_keeps_closures_and_keeps_timing():
     labels = np.array([0, 0, 3, 0, 0, 5, 5, 5, 6, 6, 5, 5, 5, 5], np.int64)
     out = np.concatenate([nf.push(labels), nf.flush()]).tolist()
     assert out == [0, 0, 0, 0, 0, 5, 5, 5, 6, 6, 5, 5, 5, 5]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-30, 5), max_size=80), st.integers(1, 12), st.lists(st.integers(0, 30), max_size=8))
+def test_voice_level_is_the_window_max_and_min_in_any_chunking(values, w, chunks):
+    """Each hop's loudest and quietest value of the last ``w`` (fewer at the start), carried
+    from chunk to chunk."""
+    x = np.array(values)
+    want = [np.array([fn.reduce(x[max(0, i - w + 1):i + 1]) for i in range(len(x))]) for fn in (np.maximum, np.minimum)]
+    level, got, i = timeline.VoiceLevel(w), [], 0
+    for n in chunks + [len(x)]:
+        part = x[i:i + n]
+        i += len(part)
+        got.append(level(part))
+    for k in range(2):
+        assert np.array_equal(np.concatenate([g[k] for g in got]), want[k])
+
+
+def _log_energy(dbfs):
+    """Log-energy of a 25 ms window (400 samples) at this RMS level, as the features compute it."""
+    return np.log(400 * (10 ** (np.asarray(dbfs, dtype=np.float64) / 20)) ** 2)
+
+
+def test_silence_level_follows_a_quiet_voice_and_not_the_room():
+    """Where a voice was heard in the last 3 s, silence is 55 dB under its loudest hop when that is
+    under -65 dBFS; a room with no voice, and a voice peaking over -10 dBFS, keep the fixed -65
+    dBFS; the voice's level reads the same in any chunking."""
+    cfg = TimelineConfig()
+    fixed = cfg.silence_log_energy
+    room = np.full(200, -80.0)                                      # 2 s of a quiet room
+    quiet_voice = np.tile([-45.0, -60.0, -85.0, -62.0], 100)        # peaks at -45 dBFS
+    loud_voice = np.tile([-5.0, -40.0, -68.0, -45.0], 100)
+    voice = timeline.VoiceLevel(300)
+
+    def level(dbfs):
+        return timeline.silence_level(*voice(_log_energy(dbfs)), cfg)
+
+    got = level(np.concatenate([room, quiet_voice]))
+    assert np.all(got[:200] == fixed)                              # the room alone: no voice yet
+    assert np.allclose(got[200:], _log_energy(-45.0 - 55))         # under the quiet voice
+    voice.reset()
+    assert np.all(level(loud_voice) == fixed)                      # -5 - 55 is over -65
+    # Off: the fixed level everywhere.
+    voice.reset()
+    off = timeline.silence_level(*voice(_log_energy(quiet_voice)), TimelineConfig(silence_below_voice_db=0))
+    assert np.all(off == fixed)
+    # Hop by hop and in uneven blocks: the same levels.
+    e = _log_energy(np.concatenate([room, quiet_voice, room * 0 - 100, loud_voice]))
+    voice.reset()
+    whole = voice(e)
+    voice.reset()
+    parts = [voice(e[a:b]) for a, b in ((0, 1), (1, 2), (2, 250), (250, 251), (251, len(e)))]
+    assert all(np.array_equal(w, np.concatenate([p[k] for p in parts])) for k, w in enumerate(whole))
+
+
+def test_rest_on_silence_rests_silent_hops_unless_off():
+    """The rest pass shows the rest mouth on silent hops only, and nowhere when switched off."""
+    labels = np.array([3, 1, 3, 2, 2, 2])
+    silent = np.array([False, False, False, True, True, True])
+    assert timeline.RestOnSilence(TimelineConfig())(labels, silent).tolist() == [3, 1, 3] + [REST_CLASS] * 3
+    assert timeline.RestOnSilence(TimelineConfig(rest_on_silence=False))(labels, silent).tolist() == labels.tolist()

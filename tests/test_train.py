@@ -227,12 +227,14 @@ def test_ensemble_averages_its_members_and_streams_like_one_model(two_tiny_model
     m = VisemeModel(out)
     assert m.info.members == (12, 12) and m.info.hidden_size == 24 and m.info.closed_gain == 1.3
     assert [r["model"] for r in m.info.training["ensemble"]] == [a.name, b.name]
-    # Streaming in chunks equals one pass over the file.
+    # Streaming in chunks equals one pass over the file (with a pause, so a tiny model's
+    # track still holds more than one shape: the rest in the pause at least).
+    audio = np.concatenate([speech_16k, np.zeros(8000, np.float32), speech_16k])
     ls = LipSync(model=m)
-    streamed = [f.viseme for i in range(0, len(speech_16k), 1234) for f in ls.push(speech_16k[i:i + 1234])]
+    streamed = [f.viseme for i in range(0, len(audio), 1234) for f in ls.push(audio[i:i + 1234])]
     streamed += [f.viseme for f in ls.flush()]
     ls.reset()
-    whole = [f.viseme for f in ls.push(speech_16k) + ls.flush()]
+    whole = [f.viseme for f in ls.push(audio) + ls.flush()]
     assert streamed == whole and len(set(whole)) > 1
     with pytest.raises(ValueError, match="ensemble"):
         train([], tmp_path / "x.onnx", TrainConfig(), init=out)
