@@ -34,8 +34,8 @@ def _timeline(args):
         cfg = replace(cfg, noise_filter=False)
     if getattr(args, "no_rest_on_silence", False):
         cfg = replace(cfg, rest_on_silence=False)
-    if getattr(args, "no_lift_quiet_voices", False):
-        cfg = replace(cfg, lift_quiet_voices=False)
+    if getattr(args, "no_voice_level_match", False):
+        cfg = replace(cfg, match_voice_level=False)
     if getattr(args, "silence_below_voice_db", None) is not None:
         if args.silence_below_voice_db < 0:
             raise SystemExit("live2d-sync: error: --silence-below-voice-db must be 0 (off) or more")
@@ -56,8 +56,8 @@ def _add_timeline_options(p) -> None:
     g.add_argument("--silence-below-voice-db", type=int, default=None, metavar="DB",
                    help="where a voice was heard in the last 3 s, silence is also this far under its loudest "
                         "moment, so a quiet recording keeps its closures (default 55; 0: only the fixed -65 dBFS)")
-    g.add_argument("--no-lift-quiet-voices", action="store_true",
-                   help="do not raise a quiet voice's level to one the model trained at")
+    g.add_argument("--no-voice-level-match", action="store_true",
+                   help="give the model the voice at its recorded level, not at the level it trained at")
     g.add_argument("--closed-gain", type=float, default=None,
                    help="scale the closed mouth's probability: above 1 finds more closures and more false "
                         "ones (default: the factor stored with the model)")

@@ -49,43 +49,45 @@ BATCH_ROWS = 16
 CALL_STEPS = 512
 
 
-# Quiet voices are lifted until the loudest hop of their last few seconds reaches this level
-# (dBFS of a 25 ms window's RMS after pre-emphasis). The model trained on voices peaking at
-# about -46 to -16 (the voices' own levels, about -22, and gains of -24 to +6 dB). Lifted to
-# -30, the real clips recorded 20 dB quieter kept 65.7 % of their closures within a frame,
-# against 63.2 lifted to -25 or -20 (README: post-processing). Those clips' voices peak at -10
-# to -34 at their own level, so few of their hops are lifted.
-QUIET_VOICE_DBFS = -30.0
-# At most this much: past it the recording's own noise (16-bit quantisation alone at -96 dBFS)
-# would be lifted into the range of speech.
+# Every voice is brought to the level the model trained at: the loudest hop of its last few
+# seconds (dBFS of a 25 ms window's RMS after pre-emphasis) to the median of the training
+# voices' loudest hops after training's gain draws (-30.3 dBFS over 600 renderings of flite,
+# festival's voices and Piper, drawn as training draws them; the voices' own levels are about
+# -22 and the gains -24 to +6 dB). The real clips peak at -6 to -34 at their own level; brought
+# to -30, they read 42.7 % closure precision at 65 % closure recall, against 41.1 left as they
+# are, and -28, -31, -34 and -38 read 42.7 to 43.1 (README: post-processing).
+VOICE_LEVEL_DBFS = -30.0
+# At most this much lift: past it the recording's own noise (16-bit quantisation alone at -96
+# dBFS) would be lifted into the range of speech.
 MAX_LIFT_DB = 30.0
+# At most this much cut: a voice peaking at full scale needs 30.
+MAX_CUT_DB = 40.0
 
 
-def lift_quiet_voice(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
-    """Raises a quiet voice's two level-dependent features to a level the model knows.
+def match_voice_level(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """Brings the voice's two level-dependent features to the level the model trained at.
 
     (n, dim) feature frames and (n,) the loudest and quietest log-energy of each frame's
     window (:class:`~live2d_sync.timeline.VoiceLevel`) -> (n, dim): ``feats`` itself when
-    nothing is lifted, else a new array. A gain on the audio adds its dB to every log-mel band,
-    so to the log-energy and (times sqrt(n_mels), the orthonormal DCT's first row) to c0, and
+    nothing moves, else a new array. A gain on the audio adds its dB to every log-mel band, so
+    to the log-energy and (times sqrt(n_mels), the orthonormal DCT's first row) to c0, and
     leaves the other cepstra and every delta as they were: this adds exactly that, without a
-    second pass over the audio. The gain is
-    ``QUIET_VOICE_DBFS`` minus the window's loudest hop, between 0 and ``MAX_LIFT_DB``, and only
-    where the window holds a voice (its loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest):
-    a room with no one speaking is left as it is. With mean normalisation (``cmn_ms``) c0 no
-    longer carries the level, and only the log-energy moves.
+    second pass over the audio. The gain is ``VOICE_LEVEL_DBFS`` minus the window's loudest
+    hop, from -``MAX_CUT_DB`` to ``MAX_LIFT_DB``, and only where the window holds a voice (its
+    loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest): a room with no one speaking is left
+    as it is. With mean normalisation (``cmn_ms``) c0 no longer carries the level, and only the
+    log-energy moves.
     """
     peak_dbfs = peak * DB_PER_LOG - 10.0 * np.log10(cfg.win)   # the log of a window's summed squares -> dBFS
-    if peak_dbfs.min(initial=np.inf) >= QUIET_VOICE_DBFS:         # a voice at its normal level: the usual case
-        return feats
     voice = (peak - floor) * DB_PER_LOG >= VOICE_OVER_FLOOR_DB
-    lift_db = np.where(voice, np.clip(QUIET_VOICE_DBFS - peak_dbfs, 0.0, MAX_LIFT_DB), 0.0)
+    gain_db = np.where(voice, np.clip(VOICE_LEVEL_DBFS - peak_dbfs, -MAX_CUT_DB, MAX_LIFT_DB), 0.0)
+    if not gain_db.any():
+        return feats
+    gain = gain_db / DB_PER_LOG
     out = feats.copy()
-    if lift_db.any():
-        lift = lift_db / DB_PER_LOG
-        out[:, LOG_ENERGY_INDEX] += lift.astype(np.float32)
-        if not cfg.cmn_ms:
-            out[:, 0] += (np.sqrt(cfg.n_mels) * lift).astype(np.float32)
+    out[:, LOG_ENERGY_INDEX] += gain.astype(np.float32)
+    if not cfg.cmn_ms:
+        out[:, 0] += (np.sqrt(cfg.n_mels) * gain).astype(np.float32)
     return out
 
 
@@ -172,7 +174,7 @@ class LipSync:
         self._floor_hops = NOISE_FLOOR_WINDOW_MS // info.features.hop_ms
         # The voice's and the room's level, read once per hop for what depends on them: the
         # silence that the rest pass and the pause resets share (so a quiet voice's closures cut
-        # neither its mouth nor its LSTM state) and the quiet-voice lift.
+        # neither its mouth nor its LSTM state) and the voice level the model is given.
         self._voice = VoiceLevel(timeline.voice_window_ms // info.features.hop_ms)
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
         self._features = FeatureStream(info.features)
@@ -249,8 +251,8 @@ class LipSync:
         silent = energy < silence_level(peak, floor, self.timeline)
         self._energy.append(energy)
         self._silent.append(silent)
-        if self.timeline.lift_quiet_voices:
-            feats = lift_quiet_voice(feats, peak, floor, self.features_cfg)
+        if self.timeline.match_voice_level:
+            feats = match_voice_level(feats, peak, floor, self.features_cfg)
         bounds = [0] + self._reset_points(silent) + [len(feats)]
         return [(feats[a:b], k > 0) for k, (a, b) in enumerate(zip(bounds, bounds[1:]))]
 

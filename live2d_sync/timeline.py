@@ -53,9 +53,9 @@ class TimelineConfig:
     # Long enough to hold a phrase's loudest syllable through its closures and pauses, short
     # enough that after a few seconds of silence the fixed level alone decides again.
     voice_window_ms: int = 3000
-    # Before the model: raise a quiet voice's level-dependent features to a level it trained at
-    # (lipsync.lift_quiet_voice). Not a timeline pass, but switched with them.
-    lift_quiet_voices: bool = True
+    # Before the model: bring the voice's level-dependent features to the level it trained at
+    # (lipsync.match_voice_level). Not a timeline pass, but switched with them.
+    match_voice_level: bool = True
     # Scales the closed mouth's probability before the per-hop decision, trading closure
     # recall against false closures. None: the factor stored with the model (measured for it).
     closed_gain: float | None = None

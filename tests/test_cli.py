@@ -158,7 +158,7 @@ def test_timeline_passes_are_switchable(tmp_path, speech_wav):
 
 def test_quiet_voice_flags(tmp_path, speech_wav):
     """A recording 30 dB under its normal level keeps its closures by default; with
-    --silence-below-voice-db 0 and --no-lift-quiet-voices (the engine before them) the mouth rests
+    --silence-below-voice-db 0 and --no-voice-level-match (the engine before them) the mouth rests
     through much of the speech and loses them; a negative level is refused."""
     import soundfile as sf
 
@@ -175,7 +175,7 @@ def test_quiet_voice_flags(tmp_path, speech_wav):
         return {v: sum(c["end"] - c["start"] for c in cues if c["value"] == v) for v in ("A", "X")}
 
     default = seconds()
-    before = seconds("--silence-below-voice-db", "0", "--no-lift-quiet-voices")
+    before = seconds("--silence-below-voice-db", "0", "--no-voice-level-match")
     assert default["A"] > 0.1 and before["A"] < default["A"] / 2
     assert before["X"] > 3 * default["X"]
     r = run("export", quiet, "-o", tmp_path / "x.json", "--silence-below-voice-db", "-5")

@@ -176,24 +176,31 @@ def test_push_many_equals_single_streams_across_pauses(speech_16k):
 
 def test_a_long_pause_makes_the_model_forget_what_came_before(speech_16k):
     """After a long pause the mouth depends only on what follows: two different openings of the
-    same length give the same shapes and probabilities once the pause has reset the model."""
+    same length give the same shapes once the pause has reset the model, and the same
+    probabilities bit for bit when the voice is given at its recorded level. With the level
+    match, what follows a pause shorter than 3 s (the window the level is read over) is heard
+    at the level of the louder voice before it, which moves probabilities by a few hundredths."""
     from live2d_sync.lipsync import STATE_RESET_QUIET_MS
 
     gap = np.zeros(16000, np.float32)
     tail = speech_16k[:24000]
     one = np.concatenate([speech_16k[:16000], gap, tail])
     two = np.concatenate([speech_16k[-16000:][::-1].copy(), gap, tail])
-    t1, t2 = track_samples(one, 16000, 24), track_samples(two, 16000, 24)
     first = int(np.ceil((1000 + STATE_RESET_QUIET_MS + 50) * 24 / 1000))   # frames past the reset
+    recorded = TimelineConfig(match_voice_level=False)
+    t1, t2 = (track_samples(x, 16000, 24, timeline=recorded) for x in (one, two))
     assert np.array_equal(t1.viseme[first:], t2.viseme[first:])
     assert np.array_equal(t1.probabilities[first:], t2.probabilities[first:])
     assert not np.array_equal(t1.probabilities[:first], t2.probabilities[:first])
+    t1, t2 = track_samples(one, 16000, 24), track_samples(two, 16000, 24)
+    assert np.array_equal(t1.viseme[first:], t2.viseme[first:])
+    assert np.abs(t1.probabilities[first:] - t2.probabilities[first:]).max() < 0.1
 
 
 def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
     """The same speech 20 to 40 dB quieter (a mic with its gain low) shows the same mouths, its
     closures included: silence is read against the voice, not only against a fixed level, and
-    the voice is lifted to a level the model knows."""
+    the model is given the voice at the level it trained at."""
     loud = track_samples(speech_16k, 16000, 24, "rhubarb").viseme
     closed = MOUTH_SETS["rhubarb"].index(CLOSED["rhubarb"])
     assert (loud == closed).sum() >= 3
@@ -203,14 +210,14 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
         assert abs(int((quiet == closed).sum()) - int((loud == closed).sum())) <= 1, db
     # With the fixed level alone and no lift (the engine before them), 30 dB under, the mouth
     # rests through most of the speech.
-    fixed = TimelineConfig(silence_below_voice_db=0, lift_quiet_voices=False)
+    fixed = TimelineConfig(silence_below_voice_db=0, match_voice_level=False)
     quiet = track_samples(speech_16k * np.float32(10 ** (-30 / 20)), 16000, 24, "rhubarb", timeline=fixed).viseme
     assert np.mean(quiet == loud) < 0.6
 
 
-def test_a_gain_moves_only_the_log_energy_and_c0_as_the_lift_does(speech_16k):
-    """What QuietVoiceLift adds is what amplifying the audio does to the features: its dB on the
-    log-energy, sqrt(n_mels) times that on c0, nothing on the other cepstra or the deltas."""
+def test_a_gain_moves_only_the_log_energy_and_c0_as_the_level_match_does(speech_16k):
+    """What match_voice_level adds is what amplifying the audio does to the features: its dB on
+    the log-energy, sqrt(n_mels) times that on c0, nothing on the other cepstra or the deltas."""
     from live2d_sync.features import LOG_ENERGY_INDEX, FeatureConfig, compute_features
 
     cfg = FeatureConfig()
@@ -223,11 +230,11 @@ def test_a_gain_moves_only_the_log_energy_and_c0_as_the_lift_does(speech_16k):
     assert np.allclose(b[:, rest], a[:, rest], atol=1e-3)
 
 
-def test_quiet_voice_lift_raises_only_a_quiet_voice():
-    """A voice peaking at -50 dBFS is lifted by 20 dB (to -30) on its log-energy and c0 only; a
-    voice at -15 dBFS and a room with no voice in it are left as they are."""
+def test_voice_level_match_brings_any_voice_to_the_trained_level():
+    """A voice peaking at -50 dBFS is lifted by 20 dB and one peaking at -10 cut by 20, both to
+    -30, on their log-energy and c0 only; a room with no voice in it is left as it is."""
     from live2d_sync.features import LOG_ENERGY_INDEX, FeatureConfig
-    from live2d_sync.lipsync import MAX_LIFT_DB, QUIET_VOICE_DBFS, lift_quiet_voice
+    from live2d_sync.lipsync import VOICE_LEVEL_DBFS, match_voice_level
     from live2d_sync.timeline import VoiceLevel
 
     cfg = FeatureConfig()
@@ -238,22 +245,21 @@ def test_quiet_voice_lift_raises_only_a_quiet_voice():
         f[:, LOG_ENERGY_INDEX] = np.log(cfg.win * (10 ** (np.asarray(dbfs) / 20)) ** 2)
         return f
 
-    def lift(f):
-        return lift_quiet_voice(f, *VoiceLevel(300)(f[:, LOG_ENERGY_INDEX]), cfg)
+    def matched(f):
+        return match_voice_level(f, *VoiceLevel(300)(f[:, LOG_ENERGY_INDEX]), cfg)
 
     room = frames(np.full(300, -85.0) + rng.normal(0, 2, 300))
-    assert np.array_equal(lift(room), room)
-    quiet = frames(np.tile([-50.0, -70.0, -90.0, -60.0], 100))
-    lifted = lift(quiet)
-    gain = (lifted[:, LOG_ENERGY_INDEX] - quiet[:, LOG_ENERGY_INDEX]) * 10 / np.log(10)
-    # From the hop where the window has heard the voice 20 dB over its quietest hop (the third).
-    assert np.all(gain[:2] == 0) and QUIET_VOICE_DBFS + 50 <= MAX_LIFT_DB
-    assert np.allclose(gain[2:], QUIET_VOICE_DBFS + 50, atol=1e-3)
-    assert np.allclose(lifted[:, 0] - quiet[:, 0], np.sqrt(cfg.n_mels) * gain * np.log(10) / 10, atol=1e-3)
+    assert np.array_equal(matched(room), room)
     others = [i for i in range(cfg.dim) if i not in (0, LOG_ENERGY_INDEX)]
-    assert np.array_equal(lifted[:, others], quiet[:, others])
-    loud = frames(np.tile([-15.0, -40.0, -70.0, -30.0], 100))
-    assert np.array_equal(lift(loud), loud)
+    for peak_dbfs in (-50.0, -10.0):
+        voice = frames(np.tile([peak_dbfs, peak_dbfs - 30, peak_dbfs - 40, peak_dbfs - 10], 100))
+        out = matched(voice)
+        gain = (out[:, LOG_ENERGY_INDEX] - voice[:, LOG_ENERGY_INDEX]) * 10 / np.log(10)
+        # From the hop where the window has heard the voice 20 dB over its quietest hop (the second).
+        assert np.all(gain[:1] == 0)
+        assert np.allclose(gain[1:], VOICE_LEVEL_DBFS - peak_dbfs, atol=1e-3), peak_dbfs
+        assert np.allclose(out[:, 0] - voice[:, 0], np.sqrt(cfg.n_mels) * gain * np.log(10) / 10, atol=1e-3)
+        assert np.array_equal(out[:, others], voice[:, others])
 
 
 def test_intensity_follows_the_decaying_peak_in_any_chunking():
