@@ -54,7 +54,7 @@ CALL_STEPS = 512
 # voices' loudest hops after training's gain draws (-30.3 dBFS over 600 renderings of flite,
 # festival's voices and Piper, drawn as training draws them; the voices' own levels are about
 # -22 and the gains -24 to +6 dB). The real clips peak at -6 to -34 at their own level; brought
-# to -30, they read 42.7 % closure precision at 65 % closure recall, against 41.1 left as they
+# to -30, they read 42.8 % closure precision at 65 % closure recall, against 41.1 left as they
 # are, and -28, -31, -34 and -38 read 42.7 to 43.1 (README: post-processing).
 VOICE_LEVEL_DBFS = -30.0
 # At most this much lift: past it the recording's own noise (16-bit quantisation alone at -96

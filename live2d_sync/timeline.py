@@ -44,9 +44,9 @@ class TimelineConfig:
     # closures and weak consonants fall under the fixed level, and the mouth lost more than
     # half of its closures (closed R±1 29.5 % against 66.1; 30 dB under, 0.8 %). So where the
     # last ``voice_window_ms`` held a voice, a hop is silence only when it is also this far
-    # under that voice's loudest hop. For the real clips' voices (loudest hops at -15 to -20
-    # dBFS) that is -70 to -75 dBFS in speech, near the fixed level, and their scores move by
-    # 0.1 point; at 45 dB a voice 20 dB quieter kept fewer closures (R±1 58.5 % against 60.4,
+    # under that voice's loudest hop. For the real clips' voices (loudest hops mostly at -10 to
+    # -22 dBFS) that is -65 to -77 dBFS in speech, near the fixed level, and their scores move
+    # by 0.1 point; at 45 dB a voice 20 dB quieter kept fewer closures (R±1 58.5 % against 60.4,
     # read with this pass alone), 55 and 65 read alike (README: post-processing). 0 keeps the
     # fixed level alone.
     silence_below_voice_db: int = 55
@@ -103,8 +103,8 @@ def window_extremes(values: np.ndarray, w: int, fn: np.ufunc) -> np.ndarray:
 
 class VoiceLevel:
     """Per hop, the loudest and the quietest log-energy of the ``window_hops`` hops ending there
-    (of the stream so far, before that many): the voice's level and the room's. Causal, with
-    ``reset()``: chunking changes no value."""
+    (of the stream so far, until that many have passed): the voice's level and the room's.
+    Causal, with ``reset()``: chunking changes no value."""
 
     def __init__(self, window_hops: int):
         self.window_hops = max(1, window_hops)

@@ -208,8 +208,8 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
         quiet = track_samples(speech_16k * np.float32(10 ** (db / 20)), 16000, 24, "rhubarb").viseme
         assert np.mean(quiet == loud) >= 0.9, db
         assert abs(int((quiet == closed).sum()) - int((loud == closed).sum())) <= 1, db
-    # With the fixed level alone and no lift (the engine before them), 30 dB under, the mouth
-    # rests through most of the speech.
+    # With the fixed level alone and the voice at its recorded level (the engine before), 30 dB
+    # under, the mouth rests through most of the speech.
     fixed = TimelineConfig(silence_below_voice_db=0, match_voice_level=False)
     quiet = track_samples(speech_16k * np.float32(10 ** (-30 / 20)), 16000, 24, "rhubarb", timeline=fixed).viseme
     assert np.mean(quiet == loud) < 0.6
