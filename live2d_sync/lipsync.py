@@ -78,16 +78,18 @@ def match_voice_level(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cf
     as it is. With mean normalisation (``cmn_ms``) c0 no longer carries the level, and only the
     log-energy moves.
     """
-    peak_dbfs = peak * DB_PER_LOG - 10.0 * np.log10(cfg.win)   # the log of a window's summed squares -> dBFS
-    voice = (peak - floor) * DB_PER_LOG >= VOICE_OVER_FLOOR_DB
-    gain_db = np.where(voice, np.clip(VOICE_LEVEL_DBFS - peak_dbfs, -MAX_CUT_DB, MAX_LIFT_DB), 0.0)
-    if not gain_db.any():
+    # In the log-energy column's units (the log of a window's summed squares), so the work per
+    # call is a handful of array operations: a live push of 2 hops pays for each.
+    target = (VOICE_LEVEL_DBFS + 10.0 * math.log10(cfg.win)) / DB_PER_LOG
+    gain = np.minimum(np.maximum(target - peak, -MAX_CUT_DB / DB_PER_LOG), MAX_LIFT_DB / DB_PER_LOG)
+    gain[peak - floor < VOICE_OVER_FLOOR_DB / DB_PER_LOG] = 0.0
+    if not np.count_nonzero(gain):
         return feats
-    gain = gain_db / DB_PER_LOG
+    gain = gain.astype(np.float32)
     out = feats.copy()
-    out[:, LOG_ENERGY_INDEX] += gain.astype(np.float32)
+    out[:, LOG_ENERGY_INDEX] += gain
     if not cfg.cmn_ms:
-        out[:, 0] += (np.sqrt(cfg.n_mels) * gain).astype(np.float32)
+        out[:, 0] += np.float32(math.sqrt(cfg.n_mels)) * gain
     return out
 
 

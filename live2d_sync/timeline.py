@@ -13,6 +13,7 @@ Resampling from 100 Hz hops to the output rate sits between 2 and 3 (in :mod:`li
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,10 +102,16 @@ def window_extremes(values: np.ndarray, w: int, fn: np.ufunc) -> np.ndarray:
     return fn(suffix[:n], prefix[w - 1:w - 1 + n])
 
 
+# A stream's pushes of up to this many hops go through monotonic queues (a few Python steps a
+# hop: a live push of 2 hops cost 37 us with a numpy pass over each 3 s window, 11 us so);
+# longer runs, a file's blocks, through window_extremes.
+_QUEUE_HOPS = 64
+
+
 class VoiceLevel:
     """Per hop, the loudest and the quietest log-energy of the ``window_hops`` hops ending there
     (of the stream so far, until that many have passed): the voice's level and the room's.
-    Causal, with ``reset()``: chunking changes no value."""
+    Causal, with ``reset()``: chunking changes no value (both paths only compare)."""
 
     def __init__(self, window_hops: int):
         self.window_hops = max(1, window_hops)
@@ -112,18 +119,52 @@ class VoiceLevel:
 
     def reset(self) -> None:
         self._hist = np.full(self.window_hops - 1, np.nan)   # the hops before the next one
+        self._seen = 0                                        # hops so far
+        # (hop, value) of the window's candidates for its max / min, oldest first; rebuilt
+        # from _hist after a long run went the array way.
+        self._top: deque[tuple[int, float]] = deque()
+        self._bottom: deque[tuple[int, float]] = deque()
+        self._queues_current = True
+
+    def _rebuild_queues(self) -> None:
+        self._top.clear()
+        self._bottom.clear()
+        first = self._seen - len(self._hist)
+        for k, v in enumerate(self._hist.tolist()):
+            if v == v:  # not NaN
+                self._push(first + k, v)
+        self._queues_current = True
+
+    def _push(self, i: int, v: float) -> tuple[float, float]:
+        top, bottom, oldest = self._top, self._bottom, i - self.window_hops
+        while top and top[-1][1] <= v:
+            top.pop()
+        top.append((i, v))
+        if top[0][0] <= oldest:
+            top.popleft()
+        while bottom and bottom[-1][1] >= v:
+            bottom.pop()
+        bottom.append((i, v))
+        if bottom[0][0] <= oldest:
+            bottom.popleft()
+        return top[0][1], bottom[0][1]
 
     def __call__(self, log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n,) log-energy -> (peak (n,), floor (n,))."""
         e = np.asarray(log_energy, dtype=np.float64)
-        w = self.window_hops
+        n, w = len(e), self.window_hops
         ext = np.concatenate([self._hist, e])
-        self._hist = ext[len(e):]
-        if len(e) <= 8:  # one pass over each window for both, as a stream's pushes need
-            windows = [ext[i:i + w] for i in range(len(e))]
-            return (np.array([np.fmax.reduce(v) for v in windows]),
-                    np.array([np.fmin.reduce(v) for v in windows]))
-        return window_extremes(ext, w, np.fmax), window_extremes(ext, w, np.fmin)
+        if n <= _QUEUE_HOPS:
+            if not self._queues_current:
+                self._rebuild_queues()
+            pairs = [self._push(self._seen + k, v) for k, v in enumerate(e.tolist())]
+            out = (np.array([p for p, _ in pairs]), np.array([f for _, f in pairs]))
+        else:
+            self._queues_current = False
+            out = window_extremes(ext, w, np.fmax), window_extremes(ext, w, np.fmin)
+        self._hist = ext[n:]
+        self._seen += n
+        return out
 
 
 def silence_level(peak: np.ndarray, floor: np.ndarray, cfg: TimelineConfig) -> np.ndarray:
@@ -131,11 +172,11 @@ def silence_level(peak: np.ndarray, floor: np.ndarray, cfg: TimelineConfig) -> n
     the log-energy under which that hop is silence: the fixed level, or lower where the window
     held a voice (its loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest) that was quiet
     (see ``TimelineConfig.silence_below_voice_db``)."""
-    fixed = np.full(len(peak), cfg.silence_log_energy)
+    fixed = cfg.silence_log_energy
     if cfg.silence_below_voice_db <= 0:
-        return fixed
-    voice = (peak - floor) * DB_PER_LOG >= VOICE_OVER_FLOOR_DB
-    return np.where(voice, np.minimum(fixed, peak - cfg.silence_below_voice_db / DB_PER_LOG), fixed)
+        return np.full(len(peak), fixed)
+    voice = peak - floor >= VOICE_OVER_FLOOR_DB / DB_PER_LOG
+    return np.where(voice, np.minimum(peak - cfg.silence_below_voice_db / DB_PER_LOG, fixed), fixed)
 
 
 class RestOnSilence:

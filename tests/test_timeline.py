@@ -71,10 +71,10 @@ def test_noise_filter_drops_flicker_keeps_closures_and_keeps_timing():
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(-30, 5), max_size=80), st.integers(1, 12), st.lists(st.integers(0, 30), max_size=8))
+@given(st.lists(st.floats(-30, 5), max_size=300), st.integers(1, 80), st.lists(st.integers(0, 100), max_size=8))
 def test_voice_level_is_the_window_max_and_min_in_any_chunking(values, w, chunks):
     """Each hop's loudest and quietest value of the last ``w`` (fewer at the start), carried
-    from chunk to chunk."""
+    from chunk to chunk, whether a chunk goes the stream's way (a few hops) or a file's."""
     x = np.array(values)
     want = [np.array([fn.reduce(x[max(0, i - w + 1):i + 1]) for i in range(len(x))]) for fn in (np.maximum, np.minimum)]
     level, got, i = timeline.VoiceLevel(w), [], 0
