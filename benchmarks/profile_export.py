@@ -89,6 +89,7 @@ def profile(wav: Path, fmt: str) -> None:
     wrap(features.FeatureStream, "push_windows", "features: pre-emphasis, framing")
     wrap(features.FeatureStream, "static_features", "features: FFT, mel, log, DCT")
     wrap(features.FeatureStream, "push_static", "features: deltas")
+    wrap(lipsync.LipSync, "_read_level", "voice level, silence, level match")
     wrap(lipsync.LipSync, "_pieces", "pause cuts")
     wrap(lipsync, "_run_rows", "LSTM (onnxruntime)")
     wrap(lipsync.LipSync, "_model_step", "mouth-set decisions, rest")

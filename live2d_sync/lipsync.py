@@ -18,7 +18,7 @@ from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_
 from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream
 from .model import VisemeModel, load_model
 from .timeline import (DB_PER_LOG, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig,
-                       VoiceLevel, silence_level, window_extremes)
+                       VoiceLevel, silence_level)
 from .visemes import CANONICAL, CLOSED, MOUTH_SETS, joint_to_set_matrix, n_output_frames
 
 SUPPORTED_FPS = (12, 24, 30, 60)
@@ -27,10 +27,6 @@ SUPPORTED_FPS = (12, 24, 30, 60)
 INTENSITY_RANGE_DB = 40.0
 # The recent peak decays this fast, so a loud laugh does not shrink the mouth for minutes.
 PEAK_DECAY_DB_PER_S = 3.0
-# The room's noise floor is the quietest hop of the last few seconds: long enough that it
-# spans a pause or a stop closure (at the room's own level) in any phrase, short enough to
-# follow a fan switched on. Before a window has passed, it is the quietest hop so far.
-NOISE_FLOOR_WINDOW_MS = 3000
 # Hops this close to the floor are the room, not the voice: the levels of steady noise scatter
 # by a few dB above their quietest hop.
 NOISE_MARGIN_DB = 4.0
@@ -173,10 +169,10 @@ class LipSync:
         self._closed_index = self.names.index(CLOSED[mouth_set])
         self._closed_gain = info.closed_gain if timeline.closed_gain is None else timeline.closed_gain
         self._reset_hops = STATE_RESET_QUIET_MS // info.features.hop_ms
-        self._floor_hops = NOISE_FLOOR_WINDOW_MS // info.features.hop_ms
         # The voice's and the room's level, read once per hop for what depends on them: the
         # silence that the rest pass and the pause resets share (so a quiet voice's closures cut
-        # neither its mouth nor its LSTM state) and the voice level the model is given.
+        # neither its mouth nor its LSTM state), the voice level the model is given, and the
+        # room's floor that the mouth's opening is read over.
         self._voice = VoiceLevel(timeline.voice_window_ms // info.features.hop_ms)
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
         self._features = FeatureStream(info.features)
@@ -209,12 +205,12 @@ class LipSync:
         self._samples_in = 0          # at the input rate
         self._samples_model = 0       # at the model rate
         self._steps = 0               # feature frames through the model
-        # Log-energy and silence of the hops cut into pieces but not yet given their prediction.
-        self._energy: list[np.ndarray] = []
+        # (log-energy, room floor) and silence of the hops cut into pieces but not yet given
+        # their prediction.
+        self._level: list[np.ndarray] = []
         self._silent: list[np.ndarray] = []
-        self._energy_start = 0
         self._hop_probs: list[np.ndarray] = []  # canonical probabilities of hops not yet final
-        self._hop_energy: list[np.ndarray] = []
+        self._hop_level: list[np.ndarray] = []   # (log-energy, room floor) of those hops
         self._hops_final = 0
         self._frames_out = 0
         self._final_labels = np.zeros(0, np.int64)
@@ -222,10 +218,6 @@ class LipSync:
         self._final_intensity = np.zeros(0, np.float32)
         self._final_start = 0         # hop index of _final_labels[0]
         self._peak_db = None
-        # dB of the hops before the next one; until a window has passed, the floor is the quietest
-        # hop so far (a fixed stand-in such as the silence level let a noisy room's first 3 s read
-        # as a voice: 0.85-0.9 open at -50 dBFS).
-        self._floor_hist = np.full(self._floor_hops - 1, np.nan)
         self._finished = False
 
     # --- hop level -------------------------------------------------------------------------
@@ -244,17 +236,22 @@ class LipSync:
         self._quiet_run = int(run_before[n])
         return [int(i) for i in np.flatnonzero(run_before[:n] == self._reset_hops)]
 
-    def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool]]:
-        """New feature frames -> the model's input, cut at the reset points: [(frames, starts
-        after a reset)]. Reads the frames' level and silence for the hops they describe, so
-        every frame passes here once, in order, before its prediction is used."""
+    def _read_level(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """New feature frames -> (the model's input, whether each frame is silent). Keeps each
+        hop's log-energy, room floor and silence for when its prediction arrives."""
         energy = feats[:, LOG_ENERGY_INDEX].astype(np.float64)
         peak, floor = self._voice(energy)
         silent = energy < silence_level(peak, floor, self.timeline)
-        self._energy.append(energy)
+        self._level.append(np.column_stack([energy, floor]))
         self._silent.append(silent)
         if self.timeline.match_voice_level:
             feats = match_voice_level(feats, peak, floor, self.features_cfg)
+        return feats, silent
+
+    def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool]]:
+        """New feature frames -> the model's input, cut at the reset points: [(frames, starts
+        after a reset)]. Every frame passes here once, in order, before its prediction is used."""
+        feats, silent = self._read_level(feats)
         bounds = [0] + self._reset_points(silent) + [len(feats)]
         return [(feats[a:b], k > 0) for k, (a, b) in enumerate(zip(bounds, bounds[1:]))]
 
@@ -279,13 +276,14 @@ class LipSync:
 
     def _model_step(self, feats: np.ndarray, probs: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Feature frames -> (set labels, canonical probs, log-energy) of the hops they finish.
+        """Feature frames -> (set labels, canonical probs, (log-energy, room floor)) of the hops
+        they finish.
 
         ``probs``: the model's output for ``feats`` when a batcher already ran it (state updated).
         """
         d = self.model.info.delay_hops
         if not len(feats):
-            return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros(0)
+            return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros((0, 2))
         if probs is None:
             probs = self._run_model(feats)
         first = self._steps
@@ -294,38 +292,40 @@ class LipSync:
         skip = max(0, d - first)
         probs = probs[skip:]
         n = len(probs)
-        energy, silent = np.concatenate(self._energy), np.concatenate(self._silent)
-        hop_energy = energy[:n]
-        self._energy, self._silent = [energy[n:]], [silent[n:]]
+        level, silent = np.concatenate(self._level), np.concatenate(self._silent)
+        self._level, self._silent = [level[n:]], [silent[n:]]
         set_probs = probs @ self._to_set
         if self._closed_gain != 1.0:
             set_probs[:, self._closed_index] *= self._closed_gain
         labels = set_probs.argmax(axis=1)
         labels = self._rest(labels, silent[:n])
-        return labels, (probs @ self._to_canon).astype(np.float32), hop_energy
+        return labels, (probs @ self._to_canon).astype(np.float32), level[:n]
 
-    def _finalize_hops(self, labels, probs, energy, final: bool) -> None:
+    def _finalize_hops(self, labels, probs, level, final: bool) -> None:
         """Run the noise filter; append the hops it makes final."""
         self._hop_probs.append(probs)
-        self._hop_energy.append(energy)
+        self._hop_level.append(level)
         out = self._filter.push(labels)
         if final:
             out = np.concatenate([out, self._filter.flush()])
         if not len(out):
             return
         probs_all = np.concatenate(self._hop_probs)
-        energy_all = np.concatenate(self._hop_energy)
+        level_all = np.concatenate(self._hop_level)
         n = len(out)
-        self._hop_probs, self._hop_energy = [probs_all[n:]], [energy_all[n:]]
+        self._hop_probs, self._hop_level = [probs_all[n:]], [level_all[n:]]
         self._final_labels = np.concatenate([self._final_labels, out])
         self._final_probs = np.concatenate([self._final_probs, probs_all[:n]])
-        self._final_intensity = np.concatenate([self._final_intensity, self._intensity(energy_all[:n])])
+        self._final_intensity = np.concatenate([self._final_intensity, self._intensity(level_all[:n])])
         self._hops_final += n
 
     # --- frame level -----------------------------------------------------------------------
 
-    def _intensity(self, log_energy: np.ndarray) -> np.ndarray:
-        db = log_energy * DB_PER_LOG
+    def _intensity(self, level: np.ndarray) -> np.ndarray:
+        """(n, 2) log-energy and room floor of final hops (the quietest hop of the last 3 s, or
+        of the stream so far: a fixed stand-in such as the silence level let a noisy room's first
+        3 s read as a voice, 0.85-0.9 open at -50 dBFS) -> (n,) mouth opening, 0..1."""
+        db = level[:, 0] * DB_PER_LOG
         if not len(db):
             return np.zeros(0, np.float32)
         decay = PEAK_DECAY_DB_PER_S * self.features_cfg.hop_ms / 1000.0
@@ -340,7 +340,7 @@ class LipSync:
         else:
             peaks = list(itertools.accumulate(db.tolist(), step, initial=self._peak_db))[1:]
         self._peak_db = peaks[-1]
-        floor = self._noise_floor(db)
+        floor = level[:, 1] * DB_PER_LOG
         # The peak never counts as lower than a voice over the room (VOICE_OVER_FLOOR_DB): without
         # it, in a pause of 10-20 s the decaying peak sank to the room's level and the noise
         # alone opened the mouth all the way (intensity 1.0 in silence).
@@ -348,12 +348,6 @@ class LipSync:
         # Fully shut at the range's bottom or just over the room's noise, whichever is higher.
         bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
         return np.clip((db - bottom) / (peak - bottom), 0.0, 1.0).astype(np.float32)
-
-    def _noise_floor(self, db: np.ndarray) -> np.ndarray:
-        """(n,) dB of new hops -> (n,) the quietest hop of the window ending at each."""
-        ext = np.concatenate([self._floor_hist, db])
-        self._floor_hist = ext[len(db):]
-        return window_extremes(ext, self._floor_hops, np.fmin)
 
     def _hop_of(self, k: np.ndarray | int):
         """The hop an output frame shows: the one its centre falls in."""
@@ -422,9 +416,9 @@ class LipSync:
         # the last real hops get their prediction.
         pad = np.zeros(self.model.info.delay_hops * self.features_cfg.hop, np.float32)
         feats = np.concatenate([self._features.push(np.concatenate([tail, pad])), self._features.flush()])
-        labels, probs, energy = self._model_step(feats)
+        labels, probs, level = self._model_step(feats)
         keep = max(0, n_hops - self._hops_final - sum(len(p) for p in self._hop_probs))
-        self._finalize_hops(labels[:keep], probs[:keep], energy[:keep], final=True)
+        self._finalize_hops(labels[:keep], probs[:keep], level[:keep], final=True)
         self._finished = True
         duration_ms = self._samples_in * 1000.0 / self.sample_rate
         if self._hops_final == 0:

@@ -51,8 +51,11 @@ class TimelineConfig:
     # read with this pass alone), 55 and 65 read alike (README: post-processing). 0 keeps the
     # fixed level alone.
     silence_below_voice_db: int = 55
-    # Long enough to hold a phrase's loudest syllable through its closures and pauses, short
-    # enough that after a few seconds of silence the fixed level alone decides again.
+    # The voice's level is its loudest hop over this window and the room's its quietest. Long
+    # enough to hold a phrase's loudest syllable through its closures and pauses, and to span a
+    # pause or a stop closure (at the room's own level) in any phrase; short enough that after
+    # a few seconds of silence the fixed level alone decides again, and to follow a fan
+    # switched on. The mouth's opening is read over the same room level.
     voice_window_ms: int = 3000
     # Before the model: bring the voice's level-dependent features to the level it trained at
     # (lipsync.match_voice_level). Not a timeline pass, but switched with them.

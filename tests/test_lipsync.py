@@ -265,14 +265,14 @@ def test_voice_level_match_brings_any_voice_to_the_trained_level():
 def test_intensity_follows_the_decaying_peak_in_any_chunking():
     """Mouth opening: each hop's level between the room's noise floor (the quietest hop of the
     last 3 s) and a peak that decays by a fixed step per hop, the same hop by hop as in blocks."""
-    from live2d_sync.lipsync import INTENSITY_RANGE_DB, NOISE_FLOOR_WINDOW_MS, NOISE_MARGIN_DB, PEAK_DECAY_DB_PER_S
-    from live2d_sync.timeline import DB_PER_LOG, VOICE_OVER_FLOOR_DB
+    from live2d_sync.lipsync import INTENSITY_RANGE_DB, NOISE_MARGIN_DB, PEAK_DECAY_DB_PER_S
+    from live2d_sync.timeline import DB_PER_LOG, VOICE_OVER_FLOOR_DB, VoiceLevel
 
     rng = np.random.default_rng(2)
     # Speech-like levels with a quiet stretch, so the floor both falls and rises.
     log_energy = np.concatenate([rng.normal(-5, 3, 1500), rng.normal(-14, 0.5, 800), rng.normal(-5, 3, 700)])
     decay = PEAK_DECAY_DB_PER_S * 10 / 1000.0
-    w = NOISE_FLOOR_WINDOW_MS // 10
+    w = TimelineConfig().voice_window_ms // 10
     ls = LipSync()
     history = [float("inf")] * (w - 1)
     want, peak = [], None
@@ -284,7 +284,8 @@ def test_intensity_follows_the_decaying_peak_in_any_chunking():
         bottom = max(top - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
         want.append((v - bottom) / (top - bottom))
     want = np.clip(np.array(want), 0.0, 1.0).astype(np.float32)
-    got = np.concatenate([ls._intensity(log_energy[a:b]) for a, b in ((0, 1), (1, 1), (1, 700), (700, 3000))])
+    level = np.column_stack([log_energy, VoiceLevel(w)(log_energy)[1]])   # the room floor the stream reads
+    got = np.concatenate([ls._intensity(level[a:b]) for a, b in ((0, 1), (1, 1), (1, 700), (700, 3000))])
     assert got.dtype == np.float32 and np.array_equal(got, want)
 
 
