@@ -8,9 +8,9 @@ the labelled one it is matched to. Used to label recordings nobody aligned, such
 reading the prompts in their own voice, from a synthetic rendition with exact timings.
 
 A synthesizer's timings are exact for its own segmentation, but each voice's database was cut
-by its own conventions: measured on the corpora (medians), a diphone voice's P begins 5-16 ms
-before the sound stops and ends 12-21 ms after the burst, a statistical voice's B begins 22 ms
-early, and the neural voice's P 8 ms late. The lips close when the sound stops and open at the burst,
+by its own conventions: measured on the corpora (medians, README), a diphone voice's P begins
+about 10 ms before the sound stops and ends 15-18 ms after the burst, a statistical voice's B
+begins 22 ms early and its P ends 30 ms late, and the neural voice's P begins 8 ms late. The lips close when the sound stops and open at the burst,
 so :func:`snap_closures` moves each closed-mouth phone's edges to those moments when the audio
 shows them clearly, and every voice teaches the same closure.
 """
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .features import FeatureConfig, compute_features
-from .visemes import SILENCE, Phone, split_phone
+from .visemes import CLOSED_PHONES, SILENCE, Phone, split_phone
 
 # Cepstra without c0 (loudness) and without deltas: the spectral shape is what two voices saying
 # the same phone share; per-utterance normalisation removes each voice's own average timbre.
@@ -135,8 +135,6 @@ def label_own_recordings(recordings_dir: str | Path, reference_corpus: str | Pat
     return rows
 
 
-# Phones the mouth is closed for (the M / A shape).
-CLOSED_PHONES = frozenset({"M", "B", "P"})
 # Every stop and nasal: the sound stops or drops at their closure whatever makes it.
 STOP_PHONES = CLOSED_PHONES | {"T", "D", "K", "G", "N", "NG"}
 SNAP_HOP_MS = 2.5          # fine enough that snapping adds no error of its own at a 10 ms hop
@@ -156,7 +154,8 @@ def _emphasised_level_db(audio: np.ndarray, sample_rate: int) -> tuple[np.ndarra
     """
     x = np.asarray(audio, np.float64)
     # The features' coefficient; any near 1 would do, as only changes of level are compared.
-    x = np.concatenate([x[:1], x[1:] - 0.97 * x[:-1]]) if len(x) else x
+    k = FeatureConfig().preemphasis
+    x = np.concatenate([x[:1], x[1:] - k * x[:-1]]) if len(x) else x
     hop = max(1, int(round(sample_rate * SNAP_HOP_MS / 1000)))
     half = max(1, int(round(sample_rate * SNAP_WINDOW_MS / 2000)))
     c = np.concatenate([[0.0], np.cumsum(x * x)])

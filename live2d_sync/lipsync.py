@@ -18,7 +18,7 @@ from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_
 from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream
 from .model import VisemeModel, load_model
 from .timeline import (DB_PER_LOG, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig,
-                       VoiceLevel, silence_level)
+                       VoiceLevel, silence_level, voice_heard)
 from .visemes import CANONICAL, CLOSED, MOUTH_SETS, joint_to_set_matrix, n_output_frames
 
 SUPPORTED_FPS = (12, 24, 30, 60)
@@ -47,8 +47,9 @@ CALL_STEPS = 512
 
 # Every voice is brought to the level the model trained at: the loudest hop of its last few
 # seconds (dBFS of a 25 ms window's RMS after pre-emphasis) to the median of the training
-# voices' loudest hops after training's gain draws (-30.3 dBFS over 600 renderings of flite,
-# festival's voices and Piper, drawn as training draws them; the voices' own levels are about
+# voices' loudest hops after training's gain draws (-30.3 dBFS over 450 renderings of flite and
+# festival, festival's foreign voices and Piper, Piper counted twice as v4's fine-tune counts it;
+# gains drawn as training draws them; the voices' own levels are about
 # -22 and the gains -24 to +6 dB). The real clips peak at -6 to -34 at their own level; brought
 # to -30, they read 42.8 % closure precision at 65 % closure recall, against 41.1 left as they
 # are, and -28, -31, -34 and -38 read 42.7 to 43.1 (README: post-processing).
@@ -78,7 +79,7 @@ def match_voice_level(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cf
     # call is a handful of array operations: a live push of 2 hops pays for each.
     target = (VOICE_LEVEL_DBFS + 10.0 * math.log10(cfg.win)) / DB_PER_LOG
     gain = np.minimum(np.maximum(target - peak, -MAX_CUT_DB / DB_PER_LOG), MAX_LIFT_DB / DB_PER_LOG)
-    gain[peak - floor < VOICE_OVER_FLOOR_DB / DB_PER_LOG] = 0.0
+    gain[~voice_heard(peak, floor)] = 0.0
     if not np.count_nonzero(gain):
         return feats
     gain = gain.astype(np.float32)

@@ -97,8 +97,8 @@ def window_extremes(values: np.ndarray, w: int, fn: np.ufunc) -> np.ndarray:
     only comparisons, so any chunking gives the same values.
     """
     n = len(values) - w + 1
-    if n <= 8:  # a stream's push of a hop or two
-        return np.array([fn.reduce(values[i:i + w]) for i in range(max(n, 0))])
+    if n <= 0:
+        return np.zeros(0)
     blocks = np.concatenate([values, np.full(-len(values) % w, np.nan)]).reshape(-1, w)
     prefix = fn.accumulate(blocks, axis=1).ravel()
     suffix = fn.accumulate(blocks[:, ::-1], axis=1)[:, ::-1].ravel()
@@ -170,6 +170,12 @@ class VoiceLevel:
         return out
 
 
+def voice_heard(peak: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """(n,) loudest and quietest log-energy of each hop's window -> (n,) whether it held a
+    voice: its loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest, not only the room."""
+    return peak - floor >= VOICE_OVER_FLOOR_DB / DB_PER_LOG
+
+
 def silence_level(peak: np.ndarray, floor: np.ndarray, cfg: TimelineConfig) -> np.ndarray:
     """(n,) loudest and quietest log-energy of each hop's window (:class:`VoiceLevel`) -> (n,)
     the log-energy under which that hop is silence: the fixed level, or lower where the window
@@ -178,8 +184,7 @@ def silence_level(peak: np.ndarray, floor: np.ndarray, cfg: TimelineConfig) -> n
     fixed = cfg.silence_log_energy
     if cfg.silence_below_voice_db <= 0:
         return np.full(len(peak), fixed)
-    voice = peak - floor >= VOICE_OVER_FLOOR_DB / DB_PER_LOG
-    return np.where(voice, np.minimum(peak - cfg.silence_below_voice_db / DB_PER_LOG, fixed), fixed)
+    return np.where(voice_heard(peak, floor), np.minimum(peak - cfg.silence_below_voice_db / DB_PER_LOG, fixed), fixed)
 
 
 class RestOnSilence:

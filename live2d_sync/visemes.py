@@ -106,6 +106,8 @@ _PHONE_JOINT.update({
     "EY": (_J("Ee", "C"), _J("Ee", "B")),
 })
 KNOWN_PHONES = frozenset(_PHONE_JOINT) | {"AH"}
+# Phones the mouth is closed for (canonical M, Rhubarb A): read from the table above.
+CLOSED_PHONES = frozenset(p for p, j in _PHONE_JOINT.items() if j == (_J("M", "A"),))
 _STRESS = re.compile(r"^([A-Z<>/#_]+?)([0-2])?$")
 
 
