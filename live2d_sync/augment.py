@@ -13,6 +13,9 @@ from scipy.signal import butter, fftconvolve, sosfilt
 import soxr
 
 SR = 16000
+# WORLD's analysis step for revoice: 5 ms is its usual rate, fine enough that pitch and
+# envelope follow a stop's release.
+WORLD_FRAME_MS = 5.0
 
 
 def gain_db(x: np.ndarray, db: float) -> np.ndarray:
@@ -82,6 +85,54 @@ def tilt(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def speed(x: np.ndarray, factor: float) -> np.ndarray:
     """Play ``factor`` times faster (pitch follows, as in tape speed perturbation)."""
     return soxr.resample(x, SR * factor, SR, quality="HQ").astype(np.float32)
+
+
+def revoice(x: np.ndarray, sample_rate: int, f0_ratio: float, formant_ratio: float,
+            f0_range: float = 1.0) -> np.ndarray:
+    """Another speaker's voice on the same timing: pitch and formants moved apart. (n,) -> (n,).
+
+    ``f0_ratio`` scales the pitch, ``f0_range`` its excursions around the utterance's mean (in
+    log frequency: 1.5 is livelier intonation, 0.6 flatter), ``formant_ratio`` moves the
+    spectral envelope up in frequency (a shorter vocal tract). WORLD (``pyworld``) analyses the
+    audio every 5 ms and resynthesises it from the changed pitch, envelope and aperiodicity,
+    frame for frame, so every phone stays where the labels put it. Needs the ``train`` extra.
+    """
+    pyworld = import_pyworld()
+    s = np.ascontiguousarray(x, dtype=np.float64)
+    f0, t = pyworld.dio(s, sample_rate, frame_period=WORLD_FRAME_MS)
+    f0 = pyworld.stonemask(s, f0, t, sample_rate)
+    envelope = pyworld.cheaptrick(s, f0, t, sample_rate)
+    aperiodicity = pyworld.d4c(s, f0, t, sample_rate)
+    voiced = f0 > 0
+    log_f0 = np.log(np.where(voiced, f0, 1.0))
+    mean = log_f0[voiced].mean() if voiced.any() else 0.0
+    new_f0 = np.where(voiced, np.exp(mean + np.log(f0_ratio) + f0_range * (log_f0 - mean)), 0.0)
+    y = pyworld.synthesize(new_f0, _warp_bins(envelope, formant_ratio), _warp_bins(aperiodicity, formant_ratio),
+                           sample_rate, frame_period=WORLD_FRAME_MS)
+    y = y[:len(s)] if len(y) >= len(s) else np.pad(y, (0, len(s) - len(y)))
+    # The same loudness as the original, so the corpus keeps its voices' levels.
+    y *= np.sqrt(np.mean(s ** 2) / max(float(np.mean(y ** 2)), 1e-20))
+    return np.clip(y, -1.0, 1.0).astype(np.float32)
+
+
+def import_pyworld():
+    """pyworld, without the deprecation warning its ``import pkg_resources`` prints every time."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
+        import pyworld
+    return pyworld
+
+
+def _warp_bins(spec: np.ndarray, ratio: float) -> np.ndarray:
+    """(frames, bins) -> the same with every feature moved ``ratio`` times up in frequency."""
+    n = spec.shape[1]
+    src = np.clip(np.arange(n) / ratio, 0, n - 1)
+    i = np.floor(src).astype(np.int64)
+    j = np.minimum(i + 1, n - 1)
+    w = src - i
+    return np.ascontiguousarray(spec[:, i] * (1 - w) + spec[:, j] * w)
 
 
 def augment(x: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:

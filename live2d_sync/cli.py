@@ -231,6 +231,27 @@ def cmd_corpus_label(args) -> int:
     return 0
 
 
+def cmd_corpus_revoice(args) -> int:
+    from .augment import import_pyworld
+
+    try:
+        import_pyworld()
+    except ImportError:
+        return _fail("corpus revoice needs pyworld: pip install -e '.[train]'")
+    from .corpus import revoice_corpus
+
+    try:
+        rows, failed = revoice_corpus(args.source, args.output, seed=args.seed, jobs=args.jobs,
+                                      limit=args.limit, progress=not args.quiet)
+    except (ValueError, FileNotFoundError) as e:
+        return _fail(str(e))
+    hours = sum(float(r["duration_s"]) for r in rows) / 3600
+    print(f"{args.output}: {len(rows)} revoiced utterances, {hours:.2f} h")
+    for f in failed:
+        print(f"skipped {f}", file=sys.stderr)
+    return 1 if failed else 0
+
+
 def _train_module(what: str):
     """The training module, or None after telling the user which extra ``what`` needs."""
     try:
@@ -412,6 +433,16 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("-o", "--output", required=True)
     lb.add_argument("-q", "--quiet", action="store_true")
     lb.set_defaults(func=cmd_corpus_label)
+
+    rv = csub.add_parser("revoice", help="every rendering of a corpus again in another speaker's pitch and "
+                                         "formants (WORLD), same labels")
+    rv.add_argument("source", help="a corpus folder")
+    rv.add_argument("-o", "--output", required=True)
+    rv.add_argument("--seed", type=int, default=0, help="another seed, other voices")
+    rv.add_argument("--limit", type=int, default=None, help="only the first N renderings")
+    rv.add_argument("--jobs", type=int, default=None)
+    rv.add_argument("-q", "--quiet", action="store_true")
+    rv.set_defaults(func=cmd_corpus_revoice)
 
     for cmd, helptext in (("average", "average the weights of models fine-tuned from one model"),
                           ("ensemble", "one model that runs several and averages their probabilities")):

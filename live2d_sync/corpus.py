@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 import random
+import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,8 @@ DROPPED_FILE = "dropped.txt"
 ENGINES = ("flite", "festival", "festival-foreign", "espeak", "piper", "piper-accents", "kokoro")
 MANIFEST_COLUMNS = ("id", "speaker", "duration_s", "label_source", "license", "origin",
                     "engine", "voice", "rate_pct", "pitch_pct", "sentence")
+# A revoiced corpus also names the rendering each entry was made from.
+REVOICED_COLUMNS = MANIFEST_COLUMNS + ("source_id",)
 
 # (rate_pct, pitch_pct) settings a voice is rendered at; each sentence takes a few of them,
 # so the corpus covers slow and fast, low and high speech without rendering every combination.
@@ -162,12 +165,12 @@ def read_manifest(corpus_dir: str | Path) -> list[dict]:
     return [dict(zip(lines[0], l)) for l in lines[1:]]
 
 
-def write_manifest(out: Path, rows: list[dict]) -> None:
+def write_manifest(out: Path, rows: list[dict], columns: tuple[str, ...] = MANIFEST_COLUMNS) -> None:
     tmp = out / "manifest.tsv.tmp"
     with open(tmp, "w", encoding="utf-8") as f:
-        f.write("\t".join(MANIFEST_COLUMNS) + "\n")
+        f.write("\t".join(columns) + "\n")
         for r in sorted(rows, key=lambda r: r["id"]):
-            f.write("\t".join(str(r.get(c, "")) for c in MANIFEST_COLUMNS) + "\n")
+            f.write("\t".join(str(r.get(c, "")) for c in columns) + "\n")
     os.replace(tmp, out / "manifest.tsv")
 
 
@@ -237,6 +240,99 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
     if tmp.exists() and not any(tmp.iterdir()):
         tmp.rmdir()
     return rows
+
+
+# What revoice_corpus draws per rendering. Pitch 0.75-1.9 times the voice's own: on the Piper
+# voice (about 150 Hz) that spans a deep male voice to a high female or child voice (110-290
+# Hz). Formants follow pitch loosely, as vocal tracts do (women's formants sit about 15 %
+# above men's at about 1.8 times the pitch: 1.8 ** 0.2 = 1.12), with a 4 % spread of their
+# own and within the range training's VTLP warps to (0.88-1.12, plus a little). Intonation
+# 0.6 (flat) to 1.5 (lively) times the voice's own excursions.
+REVOICE_F0_RATIO = (0.75, 1.9)
+REVOICE_FORMANT_EXPONENT = 0.2
+REVOICE_FORMANT_SPREAD = 0.04
+REVOICE_FORMANT_RATIO = (0.88, 1.2)
+REVOICE_F0_RANGE = (0.6, 1.5)
+
+
+def revoice_draw(uid: str, seed: int = 0) -> tuple[float, float, float]:
+    """(pitch ratio, formant ratio, intonation range) for one rendering, the same on a rerun."""
+    # Seed 0 draws from the rendering's id alone: the draws the README's measurements used.
+    key = zlib.crc32(uid.encode())
+    rng = np.random.default_rng(key if seed == 0 else [key, seed])
+    lo, hi = REVOICE_F0_RATIO
+    f0_ratio = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    formant = f0_ratio ** REVOICE_FORMANT_EXPONENT * float(np.exp(rng.normal(0.0, REVOICE_FORMANT_SPREAD)))
+    formant = float(np.clip(formant, *REVOICE_FORMANT_RATIO))
+    return f0_ratio, formant, float(rng.uniform(*REVOICE_F0_RANGE))
+
+
+def _revoice_job(src_dir: str, out_dir: str, rows: list[dict], seed: int) -> tuple[list[dict], list[str]]:
+    """Revoice some renderings -> (their new manifest rows, "id: reason" of those that failed)."""
+    from .augment import revoice
+
+    src, out = Path(src_dir), Path(out_dir)
+    new, failed = [], []
+    for r in rows:
+        f0_ratio, formant, f0_range = revoice_draw(r["id"], seed)
+        voice, _, sentence = r["id"].partition("__")
+        tag = f"-rv{round(f0_ratio * 100)}f{round(formant * 100)}"
+        uid = f"{voice}{tag}__{sentence}" if sentence else f"{voice}{tag}"
+        try:
+            audio, phones = load_utterance(src, r["id"])
+            if not len(audio):
+                raise ValueError("no audio")
+            y = revoice(audio, CORPUS_SAMPLE_RATE, f0_ratio, formant, f0_range)
+        except (OSError, ValueError, RuntimeError) as e:   # a broken file, not the whole batch
+            failed.append(f"{r['id']}: {e}")
+            continue
+        tmp = out / f"{uid}.tmp.wav"
+        sf.write(str(tmp), y, CORPUS_SAMPLE_RATE, subtype="PCM_16")
+        write_phones(out / f"{uid}.phones.tsv", phones)
+        (out / f"{uid}.txt").write_text((src / f"{r['id']}.txt").read_text(encoding="utf-8"), encoding="utf-8")
+        os.replace(tmp, out / f"{uid}.wav")
+        new.append(dict(r, id=uid, speaker=f"{r.get('speaker', voice)}-revoiced",
+                        origin=f"{r.get('origin', voice)}, revoiced (pitch x{f0_ratio:.2f}, formants "
+                               f"x{formant:.2f}, intonation x{f0_range:.2f})",
+                        pitch_pct=str(round(f0_ratio * 100)), source_id=r["id"]))
+    return new, failed
+
+
+def revoice_corpus(src_dir: str | Path, out_dir: str | Path, *, seed: int = 0, jobs: int | None = None,
+                   limit: int | None = None, progress: bool = True, batch_size: int = 40
+                   ) -> tuple[list[dict], list[str]]:
+    """Every rendering of ``src_dir`` once more in another speaker's voice (:func:`augment.revoice`,
+    pitch and formants drawn by :func:`revoice_draw`), with the same labels; resumable.
+    Returns the manifest rows and "id: reason" for each rendering that could not be read.
+
+    A neural voice carries one real speaker's coarticulation and timing, but only one vocal
+    tract and pitch; this gives the same speech many. Ids keep their sentence (``__`` part), so
+    training's held-out sentences stay held out.
+    """
+    src, out = Path(src_dir), Path(out_dir)
+    if src.resolve() == out.resolve():
+        raise ValueError("revoice writes a new corpus folder; give an output other than the source")
+    rows = read_manifest(src)[:limit] if limit else read_manifest(src)
+    out.mkdir(parents=True, exist_ok=True)
+    done = {r.get("source_id"): r for r in read_manifest(out)} if (out / "manifest.tsv").exists() else {}
+    todo = [r for r in rows if r["id"] not in done]
+    result, failed = list(done.values()), []
+    if todo:
+        from tqdm import tqdm
+        bar = tqdm(total=len(todo), unit="utt", disable=not progress, desc="revoicing")
+        with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as ex:
+            futs = [ex.submit(_revoice_job, str(src), str(out), todo[i:i + batch_size], seed)
+                    for i in range(0, len(todo), batch_size)]
+            for n, fut in enumerate(as_completed(futs)):
+                new, lost = fut.result()
+                result += new
+                failed += lost
+                bar.update(len(new) + len(lost))
+                if n % 10 == 0:  # a killed run keeps what it made
+                    write_manifest(out, result, REVOICED_COLUMNS)
+        bar.close()
+    write_manifest(out, result, REVOICED_COLUMNS)
+    return result, failed
 
 
 def load_utterance(corpus_dir: str | Path, uid: str) -> tuple[np.ndarray, list]:

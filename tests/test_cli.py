@@ -97,6 +97,17 @@ def test_corpus_build_refuses_what_would_render_nothing(tmp_path, monkeypatch, c
     assert not (tmp_path / "c").exists()
 
 
+def test_corpus_revoice_names_what_is_wrong(tmp_path):
+    """`corpus revoice` on a folder that is not a corpus, or into its own source, says so and writes nothing."""
+    r = run("corpus", "revoice", tmp_path / "none", "-o", tmp_path / "rv", "-q")
+    assert r.returncode == 2 and "none has no manifest.tsv" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "manifest.tsv").write_text("id\tduration_s\n")
+    r = run("corpus", "revoice", tmp_path / "c", "-o", tmp_path / "c", "-q")
+    assert r.returncode == 2 and "output other than the source" in r.stderr
+    assert not (tmp_path / "rv").exists()
+
+
 def test_export_format_follows_the_output_name(tmp_path, speech_wav):
     """`-o x.tsv` writes TSV, not JSON under a .tsv name; --format, when given, decides."""
     starts = {"x.tsv": "0.00\t", "x.xml": "<?xml", "x.dat": "MohoSwitch1", "x.frames.json": '{"model"',

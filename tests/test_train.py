@@ -447,3 +447,106 @@ def test_snapped_training_labels_are_the_snapped_phones(tiny_corpus):
         assert np.array_equal(snapped, _labels(snap_closures(audio, phones, 16000, 40), len(f), fc))
         changed += int(not np.array_equal(exact, snapped))
     assert changed >= len(read_manifest(tiny_corpus)) // 2
+
+
+def _vowel(f0_hz: float, formant_hz: float, seconds: float = 1.0, sr: int = 16000) -> np.ndarray:
+    """A pulse train at ``f0_hz`` through one resonance at ``formant_hz``: a crude vowel."""
+    from scipy.signal import lfilter
+
+    n = int(seconds * sr)
+    pulses = np.zeros(n)
+    pulses[::int(sr / f0_hz)] = 1.0
+    r = np.exp(-np.pi * 120 / sr)               # 120 Hz bandwidth
+    a = [1, -2 * r * np.cos(2 * np.pi * formant_hz / sr), r * r]
+    x = lfilter([1.0], a, pulses)
+    return (0.3 * x / np.abs(x).max()).astype(np.float32)
+
+
+def test_revoice_moves_pitch_and_formants_apart_and_keeps_the_length():
+    pytest.importorskip("pyworld")
+    from live2d_sync.augment import import_pyworld, revoice
+
+    pyworld = import_pyworld()
+    sr = 16000
+    x = _vowel(120.0, 700.0)
+
+    def pitch_and_formant(y):
+        s = y.astype(np.float64)
+        f0, t = pyworld.dio(s, sr, frame_period=5.0)
+        f0 = pyworld.stonemask(s, f0, t, sr)
+        env = pyworld.cheaptrick(s, f0, t, sr)
+        mid = slice(len(f0) // 4, 3 * len(f0) // 4)
+        peak_bin = np.argmax(env[mid].mean(axis=0)[: env.shape[1] // 4])
+        return np.median(f0[mid][f0[mid] > 0]), peak_bin * sr / (2 * (env.shape[1] - 1))
+
+    f0, formant = pitch_and_formant(x)
+    for f0_ratio, formant_ratio in ((1.6, 1.0), (1.0, 1.2), (0.8, 0.9)):
+        y = revoice(x, sr, f0_ratio, formant_ratio)
+        assert len(y) == len(x) and y.dtype == np.float32
+        g0, g1 = pitch_and_formant(y)
+        assert g0 == pytest.approx(f0 * f0_ratio, rel=0.05)
+        assert g1 == pytest.approx(formant * formant_ratio, rel=0.08)
+        # The same loudness as the original.
+        assert np.sqrt(np.mean(y ** 2)) == pytest.approx(np.sqrt(np.mean(x ** 2)), rel=0.02)
+
+
+def test_revoiced_corpus_keeps_the_labels_and_the_closures(tiny_corpus, tmp_path):
+    """Each rendering once more in another voice: the same phones, length and sentence, closures
+    still quiet; a rerun redoes nothing."""
+    pytest.importorskip("pyworld")
+    import soundfile as sf
+
+    from live2d_sync.corpus import REVOICE_F0_RATIO, revoice_corpus, revoice_draw
+
+    src = read_manifest(tiny_corpus)[:4]
+    out = tmp_path / "rv"
+    rows, failed = revoice_corpus(tiny_corpus, out, limit=4, jobs=2, progress=False)
+    assert not failed
+    assert sorted(r["source_id"] for r in rows) == sorted(r["id"] for r in src)
+    assert {r["id"] for r in read_manifest(out)} == {r["id"] for r in rows}
+    by_source = {r["id"]: r for r in src}
+    ratios = set()
+    for r in read_manifest(out):
+        s = by_source[r["source_id"]]
+        assert r["sentence"] == s["sentence"] and r["id"].endswith("__" + s["sentence"])
+        assert read_phones(out / f"{r['id']}.phones.tsv") == read_phones(tiny_corpus / f"{s['id']}.phones.tsv")
+        a, sr = sf.read(out / f"{r['id']}.wav")
+        b, _ = sf.read(tiny_corpus / f"{s['id']}.wav")
+        assert sr == 16000 and len(a) == len(b)
+        f0_ratio, _, _ = revoice_draw(s["id"])
+        assert REVOICE_F0_RATIO[0] <= f0_ratio <= REVOICE_F0_RATIO[1]
+        assert int(r["pitch_pct"]) == round(f0_ratio * 100)
+        ratios.add(f0_ratio)
+        # Lips closed are still quiet: M, B and P stay well under the vowels, as in the source.
+        phones = read_phones(out / f"{r['id']}.phones.tsv")
+
+        def level(x, names):
+            segs = [x[int(s * sr):int(e * sr)] for s, e, p in phones if split_phone(p)[0] in names]
+            return 10 * np.log10(np.mean(np.concatenate(segs) ** 2) + 1e-12)
+
+        closed, vowels = {"M", "B", "P"}, {"AA", "AE", "AH", "AO", "EH", "IY", "OW", "UW", "AY", "EY"}
+        assert level(a, vowels) - level(a, closed) > 0.75 * (level(b, vowels) - level(b, closed))
+    assert len(ratios) == 4                       # every rendering gets its own voice
+    before = {p.name: p.stat().st_mtime for p in out.glob("*.wav")}
+    revoice_corpus(tiny_corpus, out, limit=4, progress=False)
+    assert {p.name: p.stat().st_mtime for p in out.glob("*.wav")} == before
+
+
+def test_revoice_skips_a_broken_rendering_and_names_it(tiny_corpus, tmp_path):
+    """One unreadable file in a corpus is reported by id and reason; the others are revoiced."""
+    pytest.importorskip("pyworld")
+    import shutil
+
+    from live2d_sync.corpus import revoice_corpus, write_manifest
+
+    src = tmp_path / "src"
+    src.mkdir()
+    good, bad = read_manifest(tiny_corpus)[:2]
+    for r in (good, bad):
+        for ext in (".wav", ".txt", ".phones.tsv"):
+            shutil.copy(tiny_corpus / f"{r['id']}{ext}", src / f"{r['id']}{ext}")
+    (src / f"{bad['id']}.wav").write_bytes(b"not audio at all")
+    write_manifest(src, [good, bad])
+    rows, failed = revoice_corpus(src, tmp_path / "rv", jobs=1, progress=False)
+    assert [r["source_id"] for r in rows] == [good["id"]]
+    assert len(failed) == 1 and failed[0].startswith(bad["id"] + ": ")
