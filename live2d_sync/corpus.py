@@ -157,6 +157,23 @@ def _render_job(out_dir: str, voice: tts.Voice, sentences: list[Sentence]) -> tu
     return rows, dropped
 
 
+def _in_workers(job, batches: list[tuple], total: int, jobs: int | None, progress: bool, desc: str):
+    """Run ``job(*batch)`` for each batch in worker processes, with a progress bar over ``total``
+    utterances; yields ``(n, rows, lost)`` as the n-th batch finishes (``job`` returns the
+    batch's manifest rows and the ids it could not make)."""
+    if not batches:
+        return
+    from tqdm import tqdm
+
+    with tqdm(total=total, unit="utt", disable=not progress, desc=desc) as bar, \
+            ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as ex:
+        futs = [ex.submit(job, *batch) for batch in batches]
+        for n, fut in enumerate(as_completed(futs)):
+            rows, lost = fut.result()
+            bar.update(len(rows) + len(lost))
+            yield n, rows, lost
+
+
 def read_manifest(corpus_dir: str | Path) -> list[dict]:
     path = Path(corpus_dir) / "manifest.tsv"
     if not path.exists():
@@ -219,21 +236,13 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
             for i in range(0, len(ss), batch_size):
                 jobs_list.append((v, ss[i:i + batch_size]))
     rows = list(done.values())
-    if jobs_list:
-        from tqdm import tqdm
-        bar = tqdm(total=sum(len(s) for _, s in jobs_list), unit="utt", disable=not progress,
-                   desc="rendering")
-        with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as ex:
-            futs = [ex.submit(_render_job, str(out), v, ss) for v, ss in jobs_list]
-            for n, fut in enumerate(as_completed(futs)):
-                new, lost = fut.result()
-                rows += new
-                dropped.update(lost)
-                bar.update(len(new) + len(lost))
-                if n % 10 == 0:  # a killed build keeps what it rendered
-                    write_manifest(out, rows)
-                    _write_dropped(dropped_file, dropped)
-        bar.close()
+    for n, new, lost in _in_workers(_render_job, [(str(out), v, ss) for v, ss in jobs_list],
+                                    sum(len(s) for _, s in jobs_list), jobs, progress, "rendering"):
+        rows += new
+        dropped.update(lost)
+        if n % 10 == 0:  # a killed build keeps what it rendered
+            write_manifest(out, rows)
+            _write_dropped(dropped_file, dropped)
     write_manifest(out, rows)
     _write_dropped(dropped_file, dropped)
     tmp = out / ".tmp"
@@ -317,20 +326,12 @@ def revoice_corpus(src_dir: str | Path, out_dir: str | Path, *, seed: int = 0, j
     done = {r.get("source_id"): r for r in read_manifest(out)} if (out / "manifest.tsv").exists() else {}
     todo = [r for r in rows if r["id"] not in done]
     result, failed = list(done.values()), []
-    if todo:
-        from tqdm import tqdm
-        bar = tqdm(total=len(todo), unit="utt", disable=not progress, desc="revoicing")
-        with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as ex:
-            futs = [ex.submit(_revoice_job, str(src), str(out), todo[i:i + batch_size], seed)
-                    for i in range(0, len(todo), batch_size)]
-            for n, fut in enumerate(as_completed(futs)):
-                new, lost = fut.result()
-                result += new
-                failed += lost
-                bar.update(len(new) + len(lost))
-                if n % 10 == 0:  # a killed run keeps what it made
-                    write_manifest(out, result, REVOICED_COLUMNS)
-        bar.close()
+    batches = [(str(src), str(out), todo[i:i + batch_size], seed) for i in range(0, len(todo), batch_size)]
+    for n, new, lost in _in_workers(_revoice_job, batches, len(todo), jobs, progress, "revoicing"):
+        result += new
+        failed += lost
+        if n % 10 == 0:  # a killed run keeps what it made
+            write_manifest(out, result, REVOICED_COLUMNS)
     write_manifest(out, result, REVOICED_COLUMNS)
     return result, failed
 
