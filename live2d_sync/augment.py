@@ -3,7 +3,8 @@
 Each function takes 16 kHz float32 audio and a numpy Generator and returns new audio of the
 same length (``speed`` changes the length and says by how much, so labels can follow).
 :func:`augment` draws a random chain of them; it runs on the fly in the training data loader,
-so every epoch hears a different room and microphone.
+so every epoch hears a different room and microphone. :func:`revoice` is the exception: too slow
+for the loader, it runs once per rendering when a corpus is made (``corpus revoice``).
 """
 from __future__ import annotations
 

@@ -435,7 +435,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.set_defaults(func=cmd_corpus_label)
 
     rv = csub.add_parser("revoice", help="every rendering of a corpus again in another speaker's pitch and "
-                                         "formants (WORLD), same labels")
+                                         "formants (WORLD), same labels; a rendering that cannot be read is "
+                                         "named and skipped (exit 1)")
     rv.add_argument("source", help="a corpus folder")
     rv.add_argument("-o", "--output", required=True)
     rv.add_argument("--seed", type=int, default=0, help="another seed, other voices")

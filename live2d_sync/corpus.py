@@ -291,6 +291,7 @@ def _revoice_job(src_dir: str, out_dir: str, rows: list[dict], seed: int) -> tup
             audio, phones = load_utterance(src, r["id"])
             if not len(audio):
                 raise ValueError("no audio")
+            text = (src / f"{r['id']}.txt").read_text(encoding="utf-8")
             y = revoice(audio, CORPUS_SAMPLE_RATE, f0_ratio, formant, f0_range)
         except (OSError, ValueError, RuntimeError) as e:   # a broken file, not the whole batch
             failed.append(f"{r['id']}: {e}")
@@ -298,7 +299,7 @@ def _revoice_job(src_dir: str, out_dir: str, rows: list[dict], seed: int) -> tup
         tmp = out / f"{uid}.tmp.wav"
         sf.write(str(tmp), y, CORPUS_SAMPLE_RATE, subtype="PCM_16")
         write_phones(out / f"{uid}.phones.tsv", phones)
-        (out / f"{uid}.txt").write_text((src / f"{r['id']}.txt").read_text(encoding="utf-8"), encoding="utf-8")
+        (out / f"{uid}.txt").write_text(text, encoding="utf-8")
         os.replace(tmp, out / f"{uid}.wav")
         new.append(dict(r, id=uid, speaker=f"{r.get('speaker', voice)}-revoiced",
                         origin=f"{r.get('origin', voice)}, revoiced (pitch x{f0_ratio:.2f}, formants "

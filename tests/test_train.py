@@ -464,7 +464,7 @@ def _vowel(f0_hz: float, formant_hz: float, seconds: float = 1.0, sr: int = 1600
 
 def test_revoice_moves_pitch_and_formants_apart_and_keeps_the_length():
     pytest.importorskip("pyworld")
-    from live2d_sync.augment import import_pyworld, revoice
+    from live2d_sync.augment import WORLD_FRAME_MS, import_pyworld, revoice
 
     pyworld = import_pyworld()
     sr = 16000
@@ -472,7 +472,7 @@ def test_revoice_moves_pitch_and_formants_apart_and_keeps_the_length():
 
     def pitch_and_formant(y):
         s = y.astype(np.float64)
-        f0, t = pyworld.dio(s, sr, frame_period=5.0)
+        f0, t = pyworld.dio(s, sr, frame_period=WORLD_FRAME_MS)
         f0 = pyworld.stonemask(s, f0, t, sr)
         env = pyworld.cheaptrick(s, f0, t, sr)
         mid = slice(len(f0) // 4, 3 * len(f0) // 4)
