@@ -188,7 +188,13 @@ def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
         raise AudioError(f"{path}: has no audio stream") from None
     except Exception as e:
         raise open_error(path, e) from None
-    rate = _file_rate(path, stream.codec_context.sample_rate or stream.rate)
+    native = stream.codec_context.sample_rate or stream.rate
+    if not native:
+        # FFmpeg picks a demuxer by the extension and opens even an empty or garbled file with
+        # it; a stream whose rate it could not read holds no audio it can decode.
+        container.close()
+        raise open_error(path, ValueError("no audio FFmpeg can decode"))
+    rate = _file_rate(path, native)
     resampler = av.AudioResampler(format="flt", layout="mono", rate=rate)
 
     def gen() -> Iterator[np.ndarray]:

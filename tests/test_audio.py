@@ -27,13 +27,16 @@ def test_errors_name_the_file_and_problem(tmp_path):
     """Missing, empty, folder and non-audio inputs each get a clear message."""
     with pytest.raises(AudioError, match="no such file"):
         load_audio(tmp_path / "nope.wav")
-    (tmp_path / "empty.wav").write_bytes(b"")
-    with pytest.raises(AudioError, match="empty"):
-        load_audio(tmp_path / "empty.wav")
-    (tmp_path / "notes.wav").write_text("these are my notes, not audio\n" * 20)
-    with pytest.raises(AudioError, match="notes.wav: not readable audio") as e:
-        load_audio(tmp_path / "notes.wav")
-    assert "Errno" not in str(e.value) and str(e.value).count("notes.wav") == 1
+    # Each extension reaches its own decoder (libsndfile or FFmpeg picks a demuxer by it), and
+    # each must still say what is wrong with the file rather than what a decoder made of it.
+    for ext in ("wav", "flac", "ogg", "mp3", "m4a", "opus"):
+        (tmp_path / f"empty.{ext}").write_bytes(b"")
+        with pytest.raises(AudioError, match=rf"empty\.{ext}: file is empty"):
+            load_audio(tmp_path / f"empty.{ext}")
+        (tmp_path / f"notes.{ext}").write_text("these are my notes, not audio\n" * 20)
+        with pytest.raises(AudioError, match=rf"notes\.{ext}: not readable audio") as e:
+            load_audio(tmp_path / f"notes.{ext}")
+        assert "Errno" not in str(e.value) and str(e.value).count(f"notes.{ext}") == 1
     with pytest.raises(AudioError, match="folder"):
         load_audio(tmp_path)
 
