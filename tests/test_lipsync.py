@@ -201,16 +201,20 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
     """The same speech 20 to 40 dB quieter (a mic with its gain low) shows the same mouths, its
     closures included: silence is read against the voice, not only against a fixed level, and
     the model is given the voice at the level it trained at."""
-    loud = track_samples(speech_16k, 16000, 24, "rhubarb").viseme
+    # A closure factor at which this 2 s clip shows several closures (the shipped 1.2 shows 2 of
+    # its 8), so that losing one to the lower level counts.
+    timeline = TimelineConfig(closed_gain=1.5)
+    loud = track_samples(speech_16k, 16000, 24, "rhubarb", timeline=timeline).viseme
     closed = MOUTH_SETS["rhubarb"].index(CLOSED["rhubarb"])
     assert (loud == closed).sum() >= 3
     for db in (-20, -30, -40):
-        quiet = track_samples(speech_16k * np.float32(10 ** (db / 20)), 16000, 24, "rhubarb").viseme
+        quiet = track_samples(speech_16k * np.float32(10 ** (db / 20)), 16000, 24, "rhubarb",
+                              timeline=timeline).viseme
         assert np.mean(quiet == loud) >= 0.9, db
         assert abs(int((quiet == closed).sum()) - int((loud == closed).sum())) <= 1, db
     # With the fixed level alone and the voice at its recorded level (the engine before), 30 dB
     # under, the mouth rests through most of the speech.
-    fixed = TimelineConfig(silence_below_voice_db=0, match_voice_level=False)
+    fixed = TimelineConfig(closed_gain=1.5, silence_below_voice_db=0, match_voice_level=False)
     quiet = track_samples(speech_16k * np.float32(10 ** (-30 / 20)), 16000, 24, "rhubarb", timeline=fixed).viseme
     assert np.mean(quiet == loud) < 0.6
 
