@@ -18,7 +18,7 @@ import numpy as np
 
 from .features import FeatureConfig
 
-SHIPPED_MODEL = "live2d_sync_v5.onnx"
+SHIPPED_MODEL = "live2d_sync_v6.onnx"
 META_PREFIX = "live2d_sync."
 
 
