@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import soxr
@@ -201,8 +203,9 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
     """The same speech 20 to 40 dB quieter (a mic with its gain low) shows the same mouths, its
     closures included: silence is read against the voice, not only against a fixed level, and
     the model is given the voice at the level it trained at."""
-    # A closure factor at which this 2 s clip shows several closures (the shipped 1.2 shows 2 of
-    # its 8), so that losing one to the lower level counts.
+    # A closure factor at which this 2 s clip shows several closures (at v6's own 1.11, as at
+    # v5's 1.2, it shows 2 closed frames where the truth has 8), so that losing one to the lower
+    # level counts.
     timeline = TimelineConfig(closed_gain=1.5)
     loud = track_samples(speech_16k, 16000, 24, "rhubarb", timeline=timeline).viseme
     closed = MOUTH_SETS["rhubarb"].index(CLOSED["rhubarb"])
@@ -214,7 +217,7 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
         assert abs(int((quiet == closed).sum()) - int((loud == closed).sum())) <= 1, db
     # With the fixed level alone and the voice at its recorded level (the engine before), 30 dB
     # under, the mouth rests through most of the speech.
-    fixed = TimelineConfig(closed_gain=1.5, silence_below_voice_db=0, match_voice_level=False)
+    fixed = replace(timeline, silence_below_voice_db=0, match_voice_level=False)
     quiet = track_samples(speech_16k * np.float32(10 ** (-30 / 20)), 16000, 24, "rhubarb", timeline=fixed).viseme
     assert np.mean(quiet == loud) < 0.6
 
