@@ -1,28 +1,16 @@
-"""Speech synthesis engines that report exact phone timings: the source of training labels.
-
-Each engine renders a sentence to a WAV file and returns the phones it spoke with their times,
-``[(start_s, end_s, phone)]`` covering the file from 0 to its end. Phones come back in the
-engines' own lower-case radio/ARPAbet spelling (``pau``, ``ax``, ``ah``, ...), which
-:mod:`live2d_sync.visemes` understands. Flite and festival are driven through their command
-lines; espeak-ng through its C API (:mod:`live2d_sync.tts_espeak`); Piper's neural voices
-through its Python package (:mod:`live2d_sync.tts_piper`); Kokoro-82M's through onnxruntime
-(:mod:`live2d_sync.tts_kokoro`). ``festival-foreign`` is festival's
-Italian, Czech and Finnish voices reading English text, their phones folded onto ARPAbet.
-"""
+"""Festival, driven through its command line in batches: English diphone and HTS voices,
+and ``festival-foreign``, its Italian, Czech and Finnish voices reading English text with
+their phones folded onto ARPAbet."""
 from __future__ import annotations
 
-import hashlib
-import shutil
 import subprocess
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import soundfile as sf
 
-Phones = list[tuple[float, float, str]]
+from .base import Phones, SynthesisError, Voice, ends_to_phones
 
-FLITE_VOICES = ("kal", "kal16", "awb", "rms", "slt")
 FESTIVAL_VOICES = {
     "kal": "voice_kal_diphone",          # festvox-kallpc16k
     "ked": "voice_ked_diphone",          # festvox-kdlpc16k
@@ -90,61 +78,6 @@ def foreign_phone(voice: str, phone: str) -> str:
     return table[p]
 
 
-class SynthesisError(RuntimeError):
-    pass
-
-
-@dataclass(frozen=True)
-class Voice:
-    """One way of speaking: an engine, a voice of it, and a rate and pitch setting.
-
-    ``rate_pct`` is speaking rate relative to the voice's own (100 = as shipped; 125 = faster);
-    ``pitch_pct`` scales the mean pitch. Engines without a control for one ignore it.
-    """
-
-    engine: str
-    name: str
-    rate_pct: int = 100
-    pitch_pct: int = 100
-
-    @property
-    def id(self) -> str:
-        return f"{self.engine}-{self.name}-r{self.rate_pct}-p{self.pitch_pct}".replace("+", "_")
-
-
-def _ends_to_phones(ends: list[tuple[float, str]], duration_s: float) -> Phones:
-    """Engine end-time lists -> contiguous segments from 0 to the end of the audio."""
-    out: Phones = []
-    start = 0.0
-    for end, phone in ends:
-        end = min(end, duration_s)
-        if end > start:
-            out.append((start, end, phone))
-            start = end
-    if duration_s > start:
-        out.append((start, duration_s, "pau"))
-    return out
-
-
-def flite(text: str, out_wav: Path, voice: Voice) -> Phones:
-    # flite's duration_stretch is a time scale: >1 is slower, so it is the inverse of the rate.
-    stretch = 100.0 / voice.rate_pct
-    cmd = ["flite", "-voice", voice.name, "-psdur", "--setf", f"duration_stretch={stretch:.3f}"]
-    if voice.pitch_pct != 100:
-        base_f0 = 100 if voice.name in ("kal", "kal16", "awb", "rms") else 160
-        cmd += ["--setf", f"int_f0_target_mean={base_f0 * voice.pitch_pct / 100:.0f}"]
-    cmd += ["-t", text, "-o", str(out_wav)]
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True)
-    except (OSError, subprocess.SubprocessError) as e:
-        raise SynthesisError(f"flite failed for voice {voice.name}: {e}") from e
-    ends = []
-    for tok in res.stdout.split():
-        phone, _, t = tok.rpartition(":")
-        if phone:
-            ends.append((float(t), phone))
-    return _ends_to_phones(ends, sf.info(str(out_wav)).duration)
-
 
 def _scheme_string(s: str) -> str:
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
@@ -177,7 +110,7 @@ def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones |
     if voice.name not in table:
         raise SynthesisError(f"unknown {voice.engine} voice {voice.name!r} (have {sorted(table)})")
     command = table[voice.name][1] if foreign else table[voice.name]
-    # English voices already speak the phone spelling visemes.py reads.
+    # English voices already speak the phone spelling live2d_sync.engine.visemes reads.
     fold = (lambda p: foreign_phone(voice.name, p)) if foreign else (lambda p: p)
     dropped: set[int] = set()
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -215,52 +148,7 @@ def festival_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones |
                 parts = line.split()
                 if len(parts) == 3 and not line.startswith("#"):
                     ends.append((float(parts[0]), fold(parts[2])))
-            out.append(_ends_to_phones(ends, sf.info(str(wav)).duration))
+            out.append(ends_to_phones(ends, sf.info(str(wav)).duration))
         return out
 
 
-def available_engines() -> dict[str, bool]:
-    espeak_ok = False
-    try:
-        from . import tts_espeak  # noqa: F401  (ctypes load of libespeak-ng)
-        espeak_ok = bool(tts_espeak.list_voices())
-    except Exception:
-        espeak_ok = False
-    from . import tts_piper
-
-    piper_ok = tts_piper.available()
-    from . import tts_kokoro
-
-    return {"flite": shutil.which("flite") is not None,
-            "festival": shutil.which("festival") is not None,
-            "festival-foreign": shutil.which("festival") is not None and bool(installed_foreign_voices()),
-            "espeak": espeak_ok,
-            "piper": piper_ok,
-            "piper-accents": piper_ok,
-            "kokoro": tts_kokoro.available()}
-
-
-def synthesize_batch(items: list[tuple[str, Path]], voice: Voice) -> list[Phones | None]:
-    """Render ``[(text, out_wav)]`` with one voice; returns each file's phones (``None``: the
-    voice could not say that sentence faithfully, and wrote no file)."""
-    if voice.engine == "flite":
-        return [flite(text, wav, voice) for text, wav in items]
-    if voice.engine in ("festival", "festival-foreign"):
-        return festival_batch(items, voice)
-    if voice.engine == "espeak":
-        from . import tts_espeak
-        rate_wpm = round(175 * voice.rate_pct / 100)
-        pitch = max(0, min(99, round(50 * voice.pitch_pct / 100)))
-        return [tts_espeak.synthesize(text, wav, voice=voice.name, rate_wpm=rate_wpm, pitch=pitch)
-                for text, wav in items]
-    if voice.engine in ("piper", "piper-accents"):
-        from . import tts_piper
-        # The seed picks the prosody noise scales, fixed per voice setting and sentence; the
-        # network samples the noise itself unseeded, so no two renderings are identical.
-        return [tts_piper.synthesize(text, wav, voice.name, voice.rate_pct,
-                                     seed=int(hashlib.sha1(f"{voice.id}|{text}".encode()).hexdigest()[:8], 16))
-                for text, wav in items]
-    if voice.engine == "kokoro":
-        from . import tts_kokoro
-        return [tts_kokoro.synthesize(text, wav, voice.name, voice.rate_pct) for text, wav in items]
-    raise SynthesisError(f"unknown engine {voice.engine!r}")
