@@ -33,9 +33,9 @@ from bench_latency import speech  # noqa: E402
 
 
 def composite_costs(character: str | None) -> dict:
-    from live2d_sync.character import DEFAULT_CHARACTER, load_character
-    from live2d_sync.render import Compositor
-    from live2d_sync.visemes import CANONICAL
+    from live2d_sync.characters.character import DEFAULT_CHARACTER, load_character
+    from live2d_sync.characters.compositor import Compositor
+    from live2d_sync.engine.visemes import CANONICAL
     ch = load_character(character or DEFAULT_CHARACTER)
     comp = Compositor(ch)
     cold, sizes = [], []

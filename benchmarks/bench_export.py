@@ -56,8 +56,8 @@ def main():
         wav = Path(tmp) / "speech.wav"
         sf.write(wav, audio, 16000, subtype="PCM_16")
         # Start-up (imports, model load) is part of a user's run but not of the per-audio rate.
-        base = [sys.executable, "-c", "import live2d_sync.cli as c; import live2d_sync.lipsync, live2d_sync.export;"
-                f"from live2d_sync.model import load_model; load_model({a.model!r})"]
+        base = [sys.executable, "-c", "import live2d_sync.cli as c; import live2d_sync.engine.lipsync, live2d_sync.engine.formats;"
+                f"from live2d_sync.engine.model import load_model; load_model({a.model!r})"]
         startup = min(child_cpu(base)[0] for _ in range(a.repeat))
         print(describe())
         print(f"audio: {seconds / 60:.1f} min of speech; process start-up (imports + model load): "
@@ -85,18 +85,18 @@ def main():
             print(f"| {minutes:g} min | {int(r.stdout.split()[-1]) / 1024:.0f} MB |")
             long_wav.unlink()
 
-        from live2d_sync.audio import load_audio
-        from live2d_sync.export import write_track
-        from live2d_sync.features import compute_features
-        from live2d_sync.lipsync import track_file
-        from live2d_sync.model import load_model
+        from live2d_sync.engine.audio import load_audio
+        from live2d_sync.engine.formats import write_track
+        from live2d_sync.engine.features import compute_features
+        from live2d_sync.engine.lipsync import track_file
+        from live2d_sync.engine.model import load_model
 
         m = load_model(a.model)
         t = time.process_time(); x = load_audio(wav); t_dec = time.process_time() - t
         t = time.process_time(); f = compute_features(x, m.info.features); t_feat = time.process_time() - t
         t = time.process_time(); m.run(f[None], m.initial_state()); t_lstm = time.process_time() - t
         # As export runs it: the pieces between long pauses side by side.
-        from live2d_sync.lipsync import LipSync, _run_rows
+        from live2d_sync.engine.lipsync import LipSync, _run_rows
         ls = LipSync(model=m)
         rows = ls._piece_rows(ls._pieces(f))
         t = time.process_time(); _run_rows(m, rows); t_rows = time.process_time() - t

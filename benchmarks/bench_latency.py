@@ -74,7 +74,7 @@ def stats(url: str) -> dict:
 
 def need_ms(audio: np.ndarray, rate: int, fps: float, mouth_set: str = "canonical") -> dict[int, float]:
     """For each frame, the audio time (ms) at which the engine releases it, to 1 ms."""
-    from live2d_sync.lipsync import LipSync
+    from live2d_sync.engine.lipsync import LipSync
     s = LipSync(sample_rate=rate, fps=int(fps), mouth_set=mouth_set)
     x = audio.astype(np.float32) / 32768
     step = max(1, rate // 1000)

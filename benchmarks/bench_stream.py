@@ -26,7 +26,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=120)
     ap.add_argument("--real-dev", default=str(HERE.parents[1] / "shared" / "data" / "real_dev"))
     a = ap.parse_args()
-    from live2d_sync.lipsync import LipSync
+    from live2d_sync.engine.lipsync import LipSync
 
     one = np.concatenate([sf.read(p, dtype="float32")[0] for p in sorted(Path(a.real_dev).glob("*.wav"))])
     print(describe() + "\n")

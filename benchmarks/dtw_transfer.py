@@ -4,17 +4,17 @@ For sentences of a corpus, a reference rendition (flite slt, normal rate) is war
 other voice's rendition; the warped track is compared, frame by frame at 24 fps, with the
 exact track that voice's synthesizer reported. Prints a table per target engine.
 
-    python benchmarks/dtw_transfer.py /work/data/corpus --sentences 40
+    python benchmarks/dtw_transfer.py data/corpus --sentences 40
 """
 import argparse
 import collections
 import time
 
 
-from live2d_sync.align import transfer_phones
-from live2d_sync.corpus import load_utterance, read_manifest
-from live2d_sync.evaluate import Counts, truth_frames
-from live2d_sync.visemes import CLOSED, MOUTH_SETS
+from live2d_sync.training.align import transfer_phones
+from live2d_sync.training.corpus import load_utterance, read_manifest
+from live2d_sync.training.evaluate import Counts, truth_frames
+from live2d_sync.engine.visemes import CLOSED, MOUTH_SETS
 
 
 def main():

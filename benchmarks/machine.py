@@ -1,7 +1,8 @@
 """What machine a benchmark ran on, so that tables from different days can be compared.
 
-The same code has read 723x real time on one machine of this workplace and 300x on another:
-figures mean little without the processor and its arithmetic rate beside them.
+Speed figures mean little without the processor and its arithmetic rate beside them: the same
+code reads very different real-time factors on different machines (see docs/experiments.md,
+export speed).
 """
 import os
 import platform

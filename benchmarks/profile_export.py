@@ -1,11 +1,10 @@
 """Where an export's CPU time goes: one `live2d-sync export` of speech, split by stage.
 
 bench_export.py gives the totals; this splits one run, in a fresh process, into start-up
-(imports and model load; the interpreter's own start, about 0.04 s, is not in it), decoding,
-the feature steps, the LSTM, the timeline passes and writing, in CPU seconds and page faults,
-by wrapping the functions that do each. Page faults are worth watching: arrays allocated
-afresh for every block come from the kernel page by page, and once cost half the features'
-time.
+(imports and model load; the interpreter's own start is not in it), decoding, the feature
+steps, the LSTM, the timeline passes and writing, in CPU seconds and page faults, by wrapping
+the functions that do each. Page faults are worth watching: arrays allocated afresh for every
+block come from the kernel page by page (see docs/experiments.md, feature extraction speed).
 
     python benchmarks/profile_export.py [--minutes 10] [--format json] [--real-dev DIR]
 """
@@ -51,8 +50,12 @@ def main():
 def profile(wav: Path, fmt: str) -> None:
     t0, f0 = time.process_time(), _faults()
     import live2d_sync.cli as cli
-    from live2d_sync import audio, export, features, lipsync, timeline
-    from live2d_sync.model import load_model
+    from live2d_sync.engine import audio
+    from live2d_sync.engine import formats as export
+    from live2d_sync.engine import features
+    from live2d_sync.engine import lipsync
+    from live2d_sync.engine import timeline
+    from live2d_sync.engine.model import load_model
 
     load_model()
     startup = (time.process_time() - t0, _faults() - f0)

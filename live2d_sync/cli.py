@@ -5,14 +5,10 @@ import argparse
 import os
 import sys
 
-# BLAS thread pools spin on idle cores: for many small matrices (one stream's features) they
-# cost more CPU than they save, and the server and batch export parallelise by process instead.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-from .export import FORMATS  # noqa: E402  (after the thread settings: it imports numpy)
-from .lipsync import SUPPORTED_FPS as FPS_CHOICES  # noqa: E402
-from .visemes import MOUTH_SETS as _SETS  # noqa: E402
+from live2d_sync import blas_threads  # noqa: F401  (before anything imports numpy)
+from live2d_sync.engine.formats import FORMATS  # noqa: E402  (after the thread settings: it imports numpy)
+from live2d_sync.engine.lipsync import SUPPORTED_FPS as FPS_CHOICES  # noqa: E402
+from live2d_sync.engine.visemes import MOUTH_SETS as _SETS  # noqa: E402
 
 MOUTH_SETS = tuple(_SETS)
 
@@ -25,7 +21,7 @@ def _fail(msg: str) -> int:
 def _timeline(args):
     from dataclasses import replace
 
-    from .timeline import TimelineConfig
+    from live2d_sync.engine.timeline import TimelineConfig
 
     cfg = TimelineConfig()
     if getattr(args, "min_hold_ms", None) is not None:
@@ -63,16 +59,32 @@ def _add_timeline_options(p) -> None:
                         "ones (default: the factor stored with the model)")
 
 
+def _export_rig(args, fmt: str):
+    """The rig and per-avatar config (--rig, --rig-config) a rig format writes with; (None,
+    None) for the other formats. ValueError naming what is wrong."""
+    from live2d_sync.engine.formats import RIG_FORMATS, rig_for
+    from live2d_sync.engine.rigs import load_rig_config
+
+    rig, path = getattr(args, "rig", None), getattr(args, "rig_config", None)
+    if fmt not in RIG_FORMATS:
+        if rig or path:
+            raise ValueError(f"--rig and --rig-config are for the {', '.join(RIG_FORMATS)} formats, not {fmt}")
+        return None, None
+    config = load_rig_config(path) if path else None
+    return rig_for(fmt, rig, config), config
+
+
 def cmd_export(args) -> int:
     from pathlib import Path
 
-    from .audio import AudioError
-    from .export import EXTENSIONS, export_tree, format_for, write_track
-    from .lipsync import track_file
+    from live2d_sync.engine.audio import AudioError
+    from live2d_sync.engine.formats import EXTENSIONS, format_for, write_track
+    from live2d_sync.engine.batch import export_tree
+    from live2d_sync.engine.lipsync import track_file
 
     src = Path(args.input)
     if args.model:
-        from .model import load_model
+        from live2d_sync.engine.model import load_model
         try:
             load_model(args.model)  # once here, so a bad --model is one error, not one per file
         except (ValueError, FileNotFoundError) as e:
@@ -82,11 +94,20 @@ def cmd_export(args) -> int:
             return _fail("exporting a folder needs -o OUT_FOLDER")
         if Path(args.output).exists() and not Path(args.output).is_dir():
             return _fail(f"{args.output} is a file; exporting a folder needs -o OUT_FOLDER")
+        try:
+            rig, rig_config = _export_rig(args, args.format or "json")
+        except ValueError as e:
+            return _fail(str(e))
         summary = export_tree(src, args.output, args.format or "json", args.fps, args.mouth_set, args.jobs, args.model,
-                              progress=not args.quiet, force=args.force, timeline=_timeline(args))
+                              progress=not args.quiet, force=args.force, timeline=_timeline(args),
+                              rig=rig, rig_config=rig_config)
         print(summary.text())
         return 1 if summary.failed else 0
     fmt = args.format or format_for(args.output)
+    try:
+        rig, rig_config = _export_rig(args, fmt)
+    except ValueError as e:
+        return _fail(str(e))
     out = Path(args.output) if args.output else src.with_name(src.stem + EXTENSIONS[fmt])
     if out.is_dir():
         out = out / (src.stem + EXTENSIONS[fmt])
@@ -94,7 +115,7 @@ def cmd_export(args) -> int:
         track = track_file(src, args.fps, args.mouth_set, args.model, _timeline(args))
     except (AudioError, FileNotFoundError) as e:
         return _fail(str(e))
-    write_track(track, out, fmt)
+    write_track(track, out, fmt, rig, rig_config)
     if not args.quiet:
         n = len(track.viseme)
         print(f"wrote {out} ({n} frame{'' if n == 1 else 's'} at {args.fps} fps, {args.mouth_set} set, "
@@ -105,7 +126,7 @@ def cmd_export(args) -> int:
 def cmd_eval(args) -> int:
     from pathlib import Path
 
-    from .audio import AudioError
+    from live2d_sync.engine.audio import AudioError
 
     try:  # evaluate_dir checks the folder (evaluate.eval_rows, corpus.read_manifest) before any work
         return _eval(args, Path(args.dir))
@@ -116,10 +137,10 @@ def cmd_eval(args) -> int:
 def _eval(args, d) -> int:
     from pathlib import Path
 
-    from .evaluate import confusion_markdown, confusion_png, evaluate_dir, markdown_table, results_json
+    from live2d_sync.training.evaluate import confusion_markdown, confusion_png, evaluate_dir, markdown_table, results_json
 
     if args.sweep_closed_gain:
-        from .evaluate import closure_sweep, sweep_markdown
+        from live2d_sync.training.evaluate import closure_sweep, sweep_markdown
 
         if args.group_by:
             return _fail("--group-by pools eval's tables; a --sweep-closed-gain reads the folder as one")
@@ -153,10 +174,10 @@ def _eval(args, d) -> int:
 
 def cmd_train(args) -> int:
     try:
-        from .train import TrainConfig, train
+        from live2d_sync.training.train import TrainConfig, train
     except ImportError as e:
         return _fail(f"training needs torch: pip install -e '.[train]' ({e})")
-    from .features import FeatureConfig
+    from live2d_sync.engine.features import FeatureConfig
 
     if args.delay_hops is not None and args.delay_hops < 0:
         return _fail(f"--delay-hops must be 0 or more, not {args.delay_hops}")
@@ -188,8 +209,8 @@ def cmd_train(args) -> int:
 
 
 def cmd_corpus_build(args) -> int:
-    from .corpus import DROPPED_FILE, ENGINES, build_corpus, check_engines, read_dropped
-    from .tts import available_engines
+    from live2d_sync.training.corpus import DROPPED_FILE, ENGINES, build_corpus, check_engines, read_dropped
+    from live2d_sync.training.synth import available_engines
 
     engines = tuple(e.strip() for e in args.engines.split(",") if e.strip()) if args.engines else ENGINES
     try:
@@ -219,8 +240,8 @@ def cmd_corpus_build(args) -> int:
 
 
 def cmd_corpus_label(args) -> int:
-    from .align import label_own_recordings
-    from .audio import AudioError
+    from live2d_sync.training.align import label_own_recordings
+    from live2d_sync.engine.audio import AudioError
 
     try:
         rows = label_own_recordings(args.recordings, args.reference, args.output, args.reference_voice,
@@ -232,13 +253,13 @@ def cmd_corpus_label(args) -> int:
 
 
 def cmd_corpus_revoice(args) -> int:
-    from .augment import import_pyworld
+    from live2d_sync.training.augment import import_pyworld
 
     try:
         import_pyworld()
     except ImportError:
         return _fail("corpus revoice needs pyworld: pip install -e '.[train]'")
-    from .corpus import revoice_corpus
+    from live2d_sync.training.corpus import revoice_corpus
 
     try:
         rows, failed = revoice_corpus(args.source, args.output, seed=args.seed, jobs=args.jobs,
@@ -255,7 +276,7 @@ def cmd_corpus_revoice(args) -> int:
 def _train_module(what: str):
     """The training module, or None after telling the user which extra ``what`` needs."""
     try:
-        from . import train
+        from live2d_sync.training import train
     except ImportError as e:
         _fail(f"{what} needs the 'train' extra: pip install -e '.[train]' ({e})")
         return None
@@ -283,7 +304,7 @@ def cmd_members(args) -> int:
     train = _train_module("splitting models")
     if train is None:
         return 2
-    from .model import shipped_model_path
+    from live2d_sync.engine.model import shipped_model_path
 
     try:
         written = train.split_ensemble(args.model or shipped_model_path(), args.output)
@@ -297,8 +318,8 @@ def cmd_members(args) -> int:
 def cmd_model(args) -> int:
     import json
 
-    from .lipsync import LipSync
-    from .model import VisemeModel
+    from live2d_sync.engine.lipsync import LipSync
+    from live2d_sync.engine.model import VisemeModel
 
     try:
         m = VisemeModel(args.path or args.model)
@@ -332,7 +353,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("input", help="audio file (WAV, FLAC, OGG, MP3, ...) or a folder of them")
     e.add_argument("-o", "--output", help="output file (or folder, for a folder input)")
     e.add_argument("--format", choices=FORMATS, default=None,
-                   help="default: from the output's name (.tsv, .xml, .dat, .frames.json), else json")
+                   help="default: from the output's name (.tsv, .xml, .dat, .frames.json, .motion3.json, "
+                        ".params.json, .csv), else json")
+    e.add_argument("--rig", choices=("live2d", "vowels", "ovr", "arkit"), default=None,
+                   help="the rig whose values motion3, params and csv carry (default: the --rig-config's, else "
+                        "live2d; arkit for csv); docs/rigs.md")
+    e.add_argument("--rig-config", metavar="AVATAR.toml", default=None,
+                   help="per-avatar parameter names, ranges, gains and envelope for the rig formats (docs/rigs.md)")
     e.add_argument("--mouth-set", choices=MOUTH_SETS, default="canonical")
     e.add_argument("--fps", type=int, choices=FPS_CHOICES, default=24)
     e.add_argument("--jobs", type=int, default=None, help="worker processes for a folder (default: all cores)")
@@ -466,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--model", help="the same as PATH")
     m.set_defaults(func=cmd_model)
 
-    for mod in ("live2d_sync.cli_art", "server.cli"):
+    for mod in ("live2d_sync.characters.cli", "server.cli", "live2d_sync.apps.cli"):
         try:
             module = __import__(mod, fromlist=["add_commands"])
         except ImportError:

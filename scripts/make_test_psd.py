@@ -31,9 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     from psd_tools import PSDImage
     from psd_tools.api.layers import Group, PixelLayer
 
-    from live2d_sync.character import load_character
-    from live2d_sync.render import over, premultiply, unpremultiply
-    from live2d_sync.visemes import CANONICAL
+    from live2d_sync.characters.character import load_character
+    from live2d_sync.characters.compositor import over, premultiply, unpremultiply
+    from live2d_sync.engine.visemes import CANONICAL
 
     ch = load_character("mochi")
     W, H = (round(v * SCALE) for v in ch.canvas_size)

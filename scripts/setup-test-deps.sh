@@ -20,6 +20,8 @@ ldconfig -p | grep -q libespeak-ng.so.1 || need+=(libespeak-ng1)
 command -v chromium >/dev/null || need+=(chromium)
 command -v chromedriver >/dev/null || need+=(chromium-driver)
 ldconfig -p | grep -q libportaudio.so.2 || need+=(libportaudio2)
+# tests/test_server_redis.py starts its own redis-server on a free port (serve --redis).
+command -v redis-server >/dev/null || need+=(redis-server)
 if [ ${#need[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq

@@ -1,8 +1,8 @@
 import sys
 
-# First, as `live2d-sync serve` does: live2d_sync.cli limits BLAS to one thread before numpy
-# loads. Without it OpenBLAS's idle worker spun on the second core, a whole core of two.
-import live2d_sync.cli  # noqa: F401, E402
+# First, as `live2d-sync serve` does: one BLAS thread, set before numpy loads (an idle
+# OpenBLAS worker otherwise spins on the second core).
+from live2d_sync import blas_threads  # noqa: F401, E402
 
 from .cli import main  # noqa: E402
 

@@ -61,6 +61,9 @@ class ServerConfig:
     preload: bool = True
     # Where engine rounds run: "thread" (in this process) or "process" (a child process).
     engine: str = "thread"
+    # redis://HOST:PORT/N: share rooms with the other replicas using the same Redis
+    # (server.sharing); None: rooms are this process's own.
+    redis_url: str | None = None
 
     def check(self) -> None:
         """Refuse an unsafe configuration before binding anything."""
@@ -89,12 +92,13 @@ class Server:
         self.lookahead_ms: float | None = None
         self.started_s = time.monotonic()
         self.counters = {"streams": 0, "frames": 0, "errors": 0}
+        self.sharing = None  # a server.sharing.Sharing with --redis
 
     # --- characters ------------------------------------------------------------------------
     def default_character(self) -> str:
         if self.config.default_character:
             return self.config.default_character
-        from live2d_sync.character import DEFAULT_CHARACTER
+        from live2d_sync.characters.character import DEFAULT_CHARACTER
         return DEFAULT_CHARACTER
 
     async def art(self, name: str) -> CharacterArt:
@@ -114,22 +118,22 @@ class Server:
                 loop = asyncio.get_running_loop()
                 compositor = await loop.run_in_executor(self.render_executor, _load_compositor, name)
                 art = self.arts[name] = CharacterArt(name, compositor, self.render_executor)
-                from live2d_sync.visemes import CANONICAL
+                from live2d_sync.engine.visemes import CANONICAL
                 self._warming.add(loop.create_task(art.warm(CANONICAL)))
                 self._warming = {t for t in self._warming if not t.done()}
         return art
 
     def list_characters(self) -> list[str]:
         try:
-            from live2d_sync.character import list_characters
+            from live2d_sync.characters.character import list_characters
             return sorted(list_characters())
         except Exception:  # the server still streams visemes without the art package
             return []
 
 
 def _load_compositor(name: str):
-    from live2d_sync.character import CharacterError, load_character
-    from live2d_sync.render import Compositor
+    from live2d_sync.characters.character import CharacterError, load_character
+    from live2d_sync.characters.compositor import Compositor
     try:
         character = load_character(name)
     except CharacterError as e:
@@ -247,6 +251,9 @@ async def handle_stream(request: web.Request) -> web.WebSocketResponse:
             room = srv.hub.join_publisher(request.query.get("room"), publisher)
             publisher.room = room
             try:
+                if srv.sharing is not None:
+                    await srv.sharing.claim(room)  # room_busy when another replica has a publisher
+                    publisher.shared = True
                 await publisher.run()
             finally:
                 publisher.leave()
@@ -276,10 +283,26 @@ class _Publisher:
         self.out: deque[str] = deque()
         self.out_wake = asyncio.Event()
         self.failed: ProtocolError | None = None
+        self.shared = False  # the room is claimed on the bus (--redis): events are published there
+        self.pending_warning: str | None = None
+
+    def _broadcast(self, text: str, msg: dict[str, Any]) -> None:
+        self.room.broadcast(text, msg)  # local watchers first, with no round trip
+        if self.shared:
+            self.srv.sharing.published(self.room, text, msg)
+
+    def notify(self, text: str) -> None:
+        """A warning for this publisher alone: sent during a stream, else after the next
+        ready (so a hello is always answered by ready first)."""
+        if self.stream is None:
+            self.pending_warning = text
+        elif self.failed is None:
+            self.out.append(text)
+            self.out_wake.set()
 
     def _emit(self, msg: dict[str, Any]) -> None:
         text = dumps(msg)
-        self.room.broadcast(text, msg)
+        self._broadcast(text, msg)
         if self.failed is not None:
             return
         if len(self.out) >= self.MAX_UNSENT:
@@ -349,6 +372,10 @@ class _Publisher:
         ready = ready_message(hello, stream.lookahead_ms, MOUTH_SETS[hello.mouth_set], self.room.name)
         self.room.ready = ready
         self._emit(ready)
+        warning = self.pending_warning or (self.srv.sharing.warning() if self.srv.sharing else None)
+        self.pending_warning = None
+        if warning:
+            self.notify(warning)
 
     async def _audio(self, data: bytes) -> None:
         limits = self.srv.limits
@@ -395,8 +422,11 @@ class _Publisher:
             # Watchers (an OBS page) learn that the stream is over and rest the mouth.
             duration_ms = 1000.0 * self.decoder.samples / self.hello.sample_rate
             msg = end_message(self.frames, duration_ms, reason="disconnected")
-            self.room.broadcast(dumps(msg), msg)
+            self._broadcast(dumps(msg), msg)
             self.stream = None
+        if self.shared:
+            self.srv.sharing.release(self.room)
+            self.shared = False
         self.srv.hub.leave_publisher(self.room, self)
 
 
@@ -448,13 +478,22 @@ async def handle_watch(request: web.Request) -> web.WebSocketResponse:
         with _Connection(srv):
             room = srv.hub.join_subscriber(request.query.get("room"), watcher)
             try:
+                if srv.sharing is not None:
+                    # Events of the room's publisher on another replica; they reach this
+                    # watcher's queue, which is sent after "watching".
+                    await srv.sharing.watch(room)
                 await ws.send_str(dumps({"type": "watching", "protocol": PROTOCOL_VERSION, "room": room.name,
                                          "streaming": room.ready is not None}))
-                if room.ready is not None:
+                if room.ready is not None and not watcher.queue.items:
                     watcher.deliver(dumps(room.ready), room.ready)
+                warning = srv.sharing.warning() if srv.sharing is not None else None
+                if warning:
+                    watcher.deliver(warning, {})
                 await _run_with_sender(ws, watcher.run(), "watchers")
             finally:
                 srv.hub.leave_subscriber(room, watcher)
+                if srv.sharing is not None:
+                    srv.sharing.unwatch(room.name)
     return ws
 
 
@@ -485,6 +524,11 @@ async def handle_obs(request: web.Request) -> web.WebSocketResponse:
             try:
                 await ws.send_str(dumps({"type": "stage", "protocol": PROTOCOL_VERSION, "room": room_name,
                                          "character": art.name, "width": w, "height": h}))
+                if srv.sharing is not None:
+                    await srv.sharing.watch(stage.room)  # the stage composites remote streams too
+                    warning = srv.sharing.warning()
+                    if warning:
+                        viewer.offer(None, warning)
                 await _run_with_sender(ws, viewer.run(), "OBS viewers")
             finally:
                 stage.remove_viewer(viewer)
@@ -492,6 +536,8 @@ async def handle_obs(request: web.Request) -> web.WebSocketResponse:
                     del srv.stages[key]
                     await stage.close()
                     srv.hub.leave_subscriber(stage.room, stage)
+                    if srv.sharing is not None:
+                        srv.sharing.unwatch(room_name)
     return ws
 
 
@@ -568,13 +614,16 @@ async def handle_character(request: web.Request) -> web.Response:
 
 async def handle_stats(request: web.Request) -> web.Response:
     srv = request.app[SERVER]
-    return web.json_response({
+    stats = {
         "uptime_s": round(time.monotonic() - srv.started_s, 3), "connections": srv.connections,
         "rooms": len(srv.hub.rooms), "stages": len(srv.stages), "counters": srv.counters,
         "engine": srv.worker.stats(), "rss_bytes": rss_bytes(),
         "encodes": {name: art.encodes for name, art in srv.arts.items()},
         "viewer_frames_dropped": sum(v.dropped for s in srv.stages.values() for v in s.viewers),
-    })
+    }
+    if srv.sharing is not None:
+        stats["redis"] = srv.sharing.status()
+    return web.json_response(stats)
 
 
 def rss_bytes(pid: int | str = "self") -> int | None:
@@ -642,8 +691,8 @@ def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str):
     same file reader at its own rate."""
     import tempfile
 
-    from live2d_sync.audio import AudioError
-    from live2d_sync.lipsync import track_file
+    from live2d_sync.engine.audio import AudioError
+    from live2d_sync.engine.lipsync import track_file
     fps_arg: float | int = int(fps) if float(fps).is_integer() else fps
     with tempfile.NamedTemporaryFile(suffix=suffix, prefix="live2d-upload-") as tmp:
         tmp.write(data)
@@ -657,8 +706,8 @@ def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str):
 
 
 def _export(data: bytes, fmt: str, fps: float, mouth_set: str, suffix: str) -> str:
-    from live2d_sync.audio import AudioError
-    from live2d_sync.export import format_track
+    from live2d_sync.engine.audio import AudioError
+    from live2d_sync.engine.formats import format_track
     try:
         track = _track_upload(data, fps, mouth_set, suffix)
     except AudioError as e:
@@ -722,6 +771,10 @@ async def _on_startup(app: web.Application) -> None:
             await srv.art(srv.default_character())
         except Exception as e:  # the visemes still stream; only OBS frames need the art
             log.warning("default character not loaded: %s", e)
+    if srv.config.redis_url:
+        from .sharing import Sharing  # imports redis only with --redis
+        srv.sharing = Sharing(srv, srv.config.redis_url)
+        await srv.sharing.start()
 
 
 async def _on_shutdown(app: web.Application) -> None:
@@ -735,6 +788,8 @@ async def _on_shutdown(app: web.Application) -> None:
 
 async def _on_cleanup(app: web.Application) -> None:
     srv = app[SERVER]
+    if srv.sharing is not None:
+        await srv.sharing.close()
     for stage in list(srv.stages.values()):
         await stage.close()
     for t in srv._warming:

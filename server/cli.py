@@ -37,6 +37,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="run the engine in a thread of the server or in a child process (default %(default)s)")
     p.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default="asyncio",
                    help="event loop: asyncio's, uvloop (pip install uvloop), or auto (uvloop when installed)")
+    p.add_argument("--redis", default=None, metavar="URL",
+                   help="share rooms with other replicas through this Redis (redis://HOST:PORT/N): publish "
+                        "to one, watch from any (see docs/scaling.md)")
     p.add_argument("-v", "--verbose", action="store_true", help="log each connection's errors")
     p.set_defaults(func=serve_command)
 
@@ -76,13 +79,21 @@ def serve_command(args: argparse.Namespace) -> int:
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
-                          default_character=args.character, limits=limits, engine=args.engine)
+                          default_character=args.character, limits=limits, engine=args.engine,
+                          redis_url=args.redis)
     try:
         config.check()
+        if args.redis:
+            if not args.redis.startswith(("redis://", "rediss://", "unix://")):
+                raise ValueError(f"--redis {args.redis!r} is not a redis://HOST:PORT/N URL")
+            try:
+                import redis.asyncio  # noqa: F401
+            except ImportError:
+                raise ValueError("--redis needs the redis package (pip install 'redis>=5')") from None
         if args.character:
             # Asked for by name: an OBS page of a character that cannot load shows nothing, so
             # say so now rather than in a log line under a working-looking banner.
-            from live2d_sync.character import load_character
+            from live2d_sync.characters.character import load_character
             load_character(args.character)
     except ValueError as e:  # CharacterError is one
         print(f"live2d-sync serve: {e}", file=sys.stderr)
@@ -109,6 +120,10 @@ def serve_command(args: argparse.Namespace) -> int:
         print(f"  publish:     {wsb}/v1/stream?room={args.room}{q}   (or: live2d-sync stream --room {args.room})")
         print(f"  watch:       {wsb}/v1/watch?room={args.room}{q}")
         print(f"  export:      curl --data-binary @speech.wav '{base}/v1/export?format=json{q}'")
+        if s.sharing is not None:
+            st = s.sharing.status()
+            print(f"  rooms shared through {st['url']} as replica {st['replica']}"
+                  + ("" if st["connected"] else f"  (not connected yet: {st['error']})"))
         print("Ctrl-C stops.", flush=True)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
@@ -189,7 +204,7 @@ def stream_command(args: argparse.Namespace) -> int:
             print(f"streaming the microphone to room {args.room!r}; Ctrl-C stops")
         return await stream_mic(url, args.room, sample_rate=args.rate, device=args.device, stop=stop, **kw)
 
-    from live2d_sync.audio import AudioError
+    from live2d_sync.engine.audio import AudioError
 
     try:
         result = asyncio.run(main())

@@ -54,7 +54,7 @@ def load_audio(path: str | Path | bytes) -> Audio:
     stream of it gets exactly the frames ``export`` gives for the same file."""
     import soundfile as sf
 
-    from live2d_sync.audio import decode_audio_bytes, open_error
+    from live2d_sync.engine.audio import decode_audio_bytes, open_error
     if not isinstance(path, bytes) and not Path(path).is_file():
         raise open_error(Path(path), FileNotFoundError("not a file"))  # missing or a folder, as export says it
     src = io.BytesIO(path) if isinstance(path, bytes) else str(path)

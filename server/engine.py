@@ -36,14 +36,14 @@ BACKENDS = ("thread", "process")
 
 def new_stream(sample_rate: int, fps: float, mouth_set: str):
     """A fresh engine stream (imported here so the server imports without loading the model)."""
-    from live2d_sync.lipsync import LipSync
+    from live2d_sync.engine.lipsync import LipSync
     fps_arg: float | int = int(fps) if float(fps).is_integer() else fps
     return LipSync(sample_rate=sample_rate, fps=fps_arg, mouth_set=mouth_set)
 
 
 def _batched_push():
     try:
-        from live2d_sync import lipsync
+        from live2d_sync.engine import lipsync
         return getattr(lipsync, "push_many", None)
     except ImportError:
         return None

@@ -14,8 +14,8 @@ from typing import Any, Iterable, Protocol
 
 import numpy as np
 
-from live2d_sync.lipsync import SUPPORTED_FPS
-from live2d_sync.visemes import MOUTH_SETS
+from live2d_sync.engine.lipsync import SUPPORTED_FPS
+from live2d_sync.engine.visemes import MOUTH_SETS
 
 PROTOCOL_VERSION = 1
 

@@ -22,6 +22,6 @@ def speech_wav() -> Path:
 
 @pytest.fixture(scope="session")
 def speech_16k(speech_wav):
-    from live2d_sync.audio import load_audio
+    from live2d_sync.engine.audio import load_audio
 
     return load_audio(speech_wav)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import corpus, tts
-from live2d_sync.visemes import KNOWN_PHONES, split_phone
+from live2d_sync.training import corpus
+from live2d_sync.training import synth as tts
+from live2d_sync.engine.visemes import KNOWN_PHONES, split_phone
 
 VOWELS = {"AA", "AE", "AH", "AO", "AW", "AY", "EH", "ER", "EY", "IH", "IY", "OW", "OY", "UH",
           "UW", "AX"}

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync.align import dtw_path, snap_closures, transfer_phones
-from live2d_sync.evaluate import Counts, truth_frames
-from live2d_sync.tts import Voice, flite
+from live2d_sync.training.align import dtw_path, snap_closures, transfer_phones
+from live2d_sync.training.evaluate import Counts, truth_frames
+from live2d_sync.training.synth import Voice, flite
 
 
 def test_dtw_recovers_a_time_stretch():
@@ -40,9 +40,9 @@ def test_transfer_between_voices_matches_their_exact_labels(tmp_path):
 
 def test_label_own_recordings(tmp_path):
     """Readings named by sentence id become a labelled corpus folder that training reads."""
-    from live2d_sync.align import label_own_recordings
-    from live2d_sync.corpus import build_corpus, read_manifest
-    from live2d_sync.visemes import read_phones
+    from live2d_sync.training.align import label_own_recordings
+    from live2d_sync.training.corpus import build_corpus, read_manifest
+    from live2d_sync.engine.visemes import read_phones
 
     text = tmp_path / "s.txt"
     text.write_text("s1\tThe boy was there when the sun rose.\n")
@@ -114,8 +114,8 @@ def test_snap_closures_keeps_every_phone_a_minimum_length():
 
 def test_snapped_lip_closures_of_real_voices_are_quieter():
     """On flite's and festival's renditions, the snapped P and B intervals hold less sound than the voices' own."""
-    from live2d_sync.align import _emphasised_level_db
-    from live2d_sync.tts import festival_batch
+    from live2d_sync.training.align import _emphasised_level_db
+    from live2d_sync.training.synth import festival_batch
 
     def festival(text, wav, voice):
         return festival_batch([(text, wav)], voice)[0]

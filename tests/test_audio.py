@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync.audio import AudioError, Resampler, decode_audio_bytes, load_audio, pcm_to_float
+from live2d_sync.engine.audio import AudioError, Resampler, decode_audio_bytes, load_audio, pcm_to_float
 
 
 def tone(sr, seconds=1.0, channels=1):
@@ -83,7 +83,7 @@ def test_pcm_decoding():
 @pytest.mark.parametrize("fmt,channels", [("WAV", 1), ("WAV", 2), ("FLAC", 1), ("AIFF", 2)])
 def test_16_bit_pcm_decodes_to_libsndfiles_own_floats(tmp_path, fmt, channels):
     """16-bit files are read as integers and scaled here; the samples equal libsndfile's floats."""
-    from live2d_sync.audio import iter_file_blocks, to_mono
+    from live2d_sync.engine.audio import iter_file_blocks, to_mono
 
     rng = np.random.default_rng(0)
     x = rng.integers(-32768, 32768, size=(50000, channels)).astype(np.int16)

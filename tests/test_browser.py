@@ -115,7 +115,7 @@ def test_mic_page_to_obs_page(srv, browser, tmp_path):
     """Speech through the mic page moves the OBS page's mouth, on transparency, matching the offline track."""
     import cv2
     import soxr
-    from live2d_sync.lipsync import track_file, track_samples
+    from live2d_sync.engine.lipsync import track_file, track_samples
 
     room = "browser"
     obs = new_page(browser, viewport={"width": 900, "height": 900})

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from live2d_sync.character import (DEFAULT_CHARACTER, CharacterError, character_dirs, check_character,
+from live2d_sync.characters.character import (DEFAULT_CHARACTER, CharacterError, character_dirs, check_character,
                                    fallback_chain, list_characters, load_character, parse_viseme)
-from live2d_sync.visemes import CANONICAL, MOUTH_SETS, PRESTON_BLAIR, RHUBARB
+from live2d_sync.engine.visemes import CANONICAL, MOUTH_SETS, PRESTON_BLAIR, RHUBARB
 
 SHIPPED = ("mochi", "nova")
 

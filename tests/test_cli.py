@@ -86,8 +86,9 @@ def test_corpus_build_refuses_what_would_render_nothing(tmp_path, monkeypatch, c
     assert r.returncode == 2 and "unknown engine 'flight'" in r.stderr
     r = run("corpus", "build", "-o", tmp_path / "c", "--text", tmp_path / "nope.txt", "--engines", "flite")
     assert r.returncode == 2 and "nope.txt: no such text file" in r.stderr and "Traceback" not in r.stderr
-    from live2d_sync import cli, tts
-    from live2d_sync.corpus import ENGINES
+    from live2d_sync import cli
+    from live2d_sync.training import synth as tts
+    from live2d_sync.training.corpus import ENGINES
 
     monkeypatch.setattr(tts, "available_engines", lambda: {e: e != "espeak" for e in ENGINES})
     text = tmp_path / "s.txt"
@@ -173,7 +174,7 @@ def test_quiet_voice_flags(tmp_path, speech_wav):
     through much of the speech and loses them; a negative level is refused."""
     import soundfile as sf
 
-    from live2d_sync.audio import load_audio
+    from live2d_sync.engine.audio import load_audio
 
     quiet = tmp_path / "quiet.wav"
     sf.write(quiet, load_audio(speech_wav) * 10 ** (-30 / 20), 16000, subtype="PCM_16")
@@ -207,7 +208,7 @@ def test_closure_factor_flag(tmp_path, speech_wav):
 
 
 def test_combining_models_needs_two(tmp_path):
-    from live2d_sync.model import shipped_model_path
+    from live2d_sync.engine.model import shipped_model_path
 
     for cmd in ("average", "ensemble"):
         r = run(cmd, shipped_model_path(), "-o", tmp_path / "x.onnx")

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync.character import load_character
-from live2d_sync.render import Compositor, RenderError, render_track
+from live2d_sync.characters.character import load_character
+from live2d_sync.characters.compositor import Compositor, RenderError, render_track
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,7 +93,7 @@ def test_scaled_output_keeps_edges_clean(glass):
 @pytest.mark.parametrize("name", ["mochi", "nova"])
 def test_compose_equals_stacking_every_layer_in_order(name):
     """Composing only the mouth's rectangle over cached stacks must give the full stack."""
-    from live2d_sync.render import over, premultiply, unpremultiply
+    from live2d_sync.characters.compositor import over, premultiply, unpremultiply
     c = load_character(name)
     comp = Compositor(c)
     for v, closed in (("Ah", False), ("W-Oo", True), ("M", False)):
@@ -249,7 +249,7 @@ def test_bad_outputs_and_tracks_are_clear_errors(tmp_path):
 def test_cli_render_json_track_and_errors(tmp_path, capsys):
     import argparse
 
-    from live2d_sync import cli_art
+    from live2d_sync.characters import cli as cli_art
     wav = _tone(tmp_path / "speech.wav", 1.0)
     (tmp_path / "speech.json").write_text(
         '{"metadata": {"soundFile": "speech.wav", "duration": 1.00}, "mouthCues": ['
@@ -269,7 +269,7 @@ def test_cli_render_json_track_and_errors(tmp_path, capsys):
 
 def test_art_commands_register_without_importing_heavy_modules():
     import subprocess
-    code = ("import argparse, sys; from live2d_sync import cli_art; p = argparse.ArgumentParser(); "
+    code = ("import argparse, sys; from live2d_sync.characters import cli as cli_art; p = argparse.ArgumentParser(); "
             "cli_art.add_commands(p.add_subparsers()); "
             "print(sorted(m for m in ('cv2', 'av', 'matplotlib', 'psd_tools') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
@@ -278,8 +278,8 @@ def test_art_commands_register_without_importing_heavy_modules():
 
 def _model_available() -> bool:
     try:
-        from live2d_sync.lipsync import track_file  # noqa: F401
-        from live2d_sync.model import load_model
+        from live2d_sync.engine.lipsync import track_file  # noqa: F401
+        from live2d_sync.engine.model import load_model
         load_model()
         return True
     except Exception:
@@ -288,7 +288,7 @@ def _model_available() -> bool:
 
 @pytest.mark.skipif(not _model_available(), reason="engine or shipped model not available")
 def test_render_through_track_file_has_one_frame_per_track_frame(tmp_path):
-    from live2d_sync.lipsync import track_file
+    from live2d_sync.engine.lipsync import track_file
     wav = _tone(tmp_path / "voice.wav", 1.3)
     track = track_file(wav, fps=24)
     res = render_track(track, load_character("nova"), tmp_path / "v.mp4")

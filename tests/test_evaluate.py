@@ -3,9 +3,9 @@ import pytest
 
 from dataclasses import replace
 
-from live2d_sync.evaluate import Counts, closure_sweep, evaluate_dir, markdown_table, sweep_markdown, truth_frames
-from live2d_sync.timeline import TimelineConfig
-from live2d_sync.visemes import MOUTH_SETS
+from live2d_sync.training.evaluate import Counts, closure_sweep, evaluate_dir, markdown_table, sweep_markdown, truth_frames
+from live2d_sync.engine.timeline import TimelineConfig
+from live2d_sync.engine.visemes import MOUTH_SETS
 
 
 def counts(truth, pred, closed=1):

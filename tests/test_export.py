@@ -4,9 +4,10 @@ import xml.etree.ElementTree as ET
 import pytest
 import soundfile as sf
 
-from live2d_sync.export import export_tree, format_track, write_track
-from live2d_sync.lipsync import track_file
-from live2d_sync.visemes import CANONICAL
+from live2d_sync.engine.formats import format_track, write_track
+from live2d_sync.engine.batch import export_tree
+from live2d_sync.engine.lipsync import track_file
+from live2d_sync.engine.visemes import CANONICAL
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +116,7 @@ def test_numbers_looked_up_are_the_numbers_formatted():
     ties (0.03125, 0.0625) included; values outside [0, 1] are formatted one by one."""
     import numpy as np
 
-    from live2d_sync.export import _spelled
+    from live2d_sync.engine.formats.frames import _spelled
 
     rng = np.random.default_rng(0)
     v = np.concatenate([rng.random(200000), np.arange(10001) / 10000, (np.arange(20000) + 0.5) / 20000,
@@ -130,7 +131,7 @@ def test_long_frames_file_entries_equal_stream_frames():
     """A track long enough for the table look-ups still writes each frame's Frame.to_dict."""
     import numpy as np
 
-    from live2d_sync.lipsync import Track
+    from live2d_sync.engine.lipsync import Track
 
     rng = np.random.default_rng(1)
     n = 12000
@@ -143,7 +144,7 @@ def test_long_frames_file_entries_equal_stream_frames():
 def test_xml_escaping_is_saxutils():
     from xml.sax.saxutils import escape
 
-    from live2d_sync.export import _escape
+    from live2d_sync.engine.formats.common import escape_xml as _escape
 
     for s in ("a&b<c>d", "&amp;<<>>", "plain", "\"quotes' & <tags>", ""):
         assert _escape(s) == escape(s)

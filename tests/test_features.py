@@ -3,7 +3,7 @@ from hypothesis import given, settings, strategies as st
 
 import pytest
 
-from live2d_sync.features import (FeatureConfig, FeatureStream, compute_features, fill_mel_gap,
+from live2d_sync.engine.features import (FeatureConfig, FeatureStream, compute_features, fill_mel_gap,
                                   hop_centres_ms, mel_filterbank, vtlp_hz)
 
 
@@ -106,7 +106,7 @@ def test_mel_gap_smooths_over_the_masked_bands_only(speech_16k):
     gapped = compute_features(x, mel_gap=(10, 18))
     assert gapped.shape == plain.shape and not np.allclose(gapped, plain)
     # Log-energy is computed from the samples, not the mel bands: the mask leaves it alone.
-    from live2d_sync.features import LOG_ENERGY_INDEX
+    from live2d_sync.engine.features import LOG_ENERGY_INDEX
     np.testing.assert_array_equal(gapped[:, LOG_ENERGY_INDEX], plain[:, LOG_ENERGY_INDEX])
 
 
@@ -128,7 +128,7 @@ def _plain_features(audio, cfg=FeatureConfig()):
     spec = np.fft.rfft(frames * np.hamming(cfg.win), n=cfg.n_fft, axis=1)
     power = spec.real ** 2 + spec.imag ** 2
     logmel = np.log(np.maximum(products(power, mel_filterbank(cfg).T.copy()), 1e-10))
-    from live2d_sync.features import dct_matrix
+    from live2d_sync.engine.features import dct_matrix
 
     static = np.concatenate([products(logmel, dct_matrix(cfg.n_mfcc, cfg.n_mels)),
                              np.log(np.maximum(np.einsum("ij,ij->i", frames, frames), 1e-10))[:, None]], axis=1)

@@ -5,9 +5,9 @@ import pytest
 import soxr
 from hypothesis import given, settings, strategies as st
 
-from live2d_sync.lipsync import LipSync, track_file, track_samples
-from live2d_sync.timeline import TimelineConfig
-from live2d_sync.visemes import CANONICAL, CLOSED, MOUTH_SETS, n_output_frames
+from live2d_sync.engine.lipsync import LipSync, track_file, track_samples
+from live2d_sync.engine.timeline import TimelineConfig
+from live2d_sync.engine.visemes import CANONICAL, CLOSED, MOUTH_SETS, n_output_frames
 
 
 def stream(audio, sizes, **kw):
@@ -100,7 +100,7 @@ def test_bad_settings_are_named(kw, msg):
 
 def test_batched_streams_equal_their_own_pushes(speech_16k):
     """Many streams pushed together (one LSTM call per step) get exactly their solo frames."""
-    from live2d_sync.lipsync import push_many
+    from live2d_sync.engine.lipsync import push_many
 
     offsets = [0, 1234, 5000]
     solo = [stream(speech_16k[o:], [320]) for o in offsets]
@@ -124,8 +124,8 @@ def test_batched_streams_equal_their_own_pushes(speech_16k):
 def test_closure_factor_comes_with_the_model_unless_the_timeline_sets_one(speech_16k, tmp_path):
     """A model's stored closure factor sets how readily it closes the mouth; an explicit one wins."""
     onnx = pytest.importorskip("onnx")
-    from live2d_sync.model import VisemeModel, shipped_model_path
-    from live2d_sync.timeline import TimelineConfig
+    from live2d_sync.engine.model import VisemeModel, shipped_model_path
+    from live2d_sync.engine.timeline import TimelineConfig
 
     m = onnx.load(str(shipped_model_path()))
     for p in m.metadata_props:
@@ -162,7 +162,7 @@ def test_streaming_equals_offline_across_long_pauses(speech_16k, sizes):
 
 def test_push_many_equals_single_streams_across_pauses(speech_16k):
     """Batched streams reset at their own pauses and give each its own frames."""
-    from live2d_sync.lipsync import push_many
+    from live2d_sync.engine.lipsync import push_many
 
     a, b = _with_pauses(speech_16k), np.concatenate([speech_16k[:5000], _with_pauses(speech_16k)])
     many = [LipSync(), LipSync()]
@@ -182,7 +182,7 @@ def test_a_long_pause_makes_the_model_forget_what_came_before(speech_16k):
     probabilities bit for bit when the voice is given at its recorded level. With the level
     match, what follows a pause shorter than 3 s (the window the level is read over) is heard
     at the level of the louder voice before it, which moves probabilities by a few hundredths."""
-    from live2d_sync.lipsync import STATE_RESET_QUIET_MS
+    from live2d_sync.engine.lipsync import STATE_RESET_QUIET_MS
 
     gap = np.zeros(16000, np.float32)
     tail = speech_16k[:24000]
@@ -225,7 +225,7 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
 def test_a_gain_moves_only_the_log_energy_and_c0_as_the_level_match_does(speech_16k):
     """What match_voice_level adds is what amplifying the audio does to the features: its dB on
     the log-energy, sqrt(n_mels) times that on c0, nothing on the other cepstra or the deltas."""
-    from live2d_sync.features import LOG_ENERGY_INDEX, FeatureConfig, compute_features
+    from live2d_sync.engine.features import LOG_ENERGY_INDEX, FeatureConfig, compute_features
 
     cfg = FeatureConfig()
     x = speech_16k[:16000] * np.float32(10 ** (-40 / 20))
@@ -240,9 +240,9 @@ def test_a_gain_moves_only_the_log_energy_and_c0_as_the_level_match_does(speech_
 def test_voice_level_match_brings_any_voice_to_the_trained_level():
     """A voice peaking at -50 dBFS is lifted by 20 dB and one peaking at -10 cut by 20, both to
     -30, on their log-energy and c0 only; a room with no voice in it is left as it is."""
-    from live2d_sync.features import LOG_ENERGY_INDEX, FeatureConfig
-    from live2d_sync.lipsync import VOICE_LEVEL_DBFS, match_voice_level
-    from live2d_sync.timeline import VoiceLevel
+    from live2d_sync.engine.features import LOG_ENERGY_INDEX, FeatureConfig
+    from live2d_sync.engine.lipsync import VOICE_LEVEL_DBFS, match_voice_level
+    from live2d_sync.engine.timeline import VoiceLevel
 
     cfg = FeatureConfig()
     rng = np.random.default_rng(3)
@@ -272,8 +272,8 @@ def test_voice_level_match_brings_any_voice_to_the_trained_level():
 def test_intensity_follows_the_decaying_peak_in_any_chunking():
     """Mouth opening: each hop's level between the room's noise floor (the quietest hop of the
     last 3 s) and a peak that decays by a fixed step per hop, the same hop by hop as in blocks."""
-    from live2d_sync.lipsync import INTENSITY_RANGE_DB, NOISE_MARGIN_DB, PEAK_DECAY_DB_PER_S
-    from live2d_sync.timeline import DB_PER_LOG, VOICE_OVER_FLOOR_DB, VoiceLevel
+    from live2d_sync.engine.lipsync import INTENSITY_RANGE_DB, NOISE_MARGIN_DB, PEAK_DECAY_DB_PER_S
+    from live2d_sync.engine.timeline import DB_PER_LOG, VOICE_OVER_FLOOR_DB, VoiceLevel
 
     rng = np.random.default_rng(2)
     # Speech-like levels with a quiet stretch, so the floor both falls and rises.
@@ -320,7 +320,7 @@ def test_the_mouth_stays_shut_through_a_long_pause_in_a_quiet_or_a_noisy_room(sp
 def test_push_takes_audio_as_callers_hold_it_and_refuses_what_would_run_wrong(speech_16k):
     """int16 PCM and (n, channels) arrays give the float mono frames; NaN, (channels, n) and
     unsigned samples get an error naming the problem instead of a silently wrong track."""
-    from live2d_sync.audio import AudioError
+    from live2d_sync.engine.audio import AudioError
 
     want = track_samples(speech_16k)
     pcm = np.round(speech_16k * 32767).astype(np.int16)

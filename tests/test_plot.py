@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import cli_art
-from live2d_sync.character import load_character
-from live2d_sync.plot import PlotError, contact_sheet, plot_track, read_json_track
+from live2d_sync.characters import cli as cli_art
+from live2d_sync.characters.character import load_character
+from live2d_sync.characters.plot import PlotError, contact_sheet, plot_track, read_json_track
 
 
 def _track(path: Path, values, sound="speech.wav", step_s=0.2) -> Path:
@@ -95,8 +95,8 @@ def test_contact_sheet_shows_every_mouth(tmp_path):
 def test_a_frames_track_reads_as_the_same_cues_as_its_json_track(tmp_path, speech_wav):
     """`export --format frames` output plots and renders too: its frames read as the cues the
     json export of the same audio writes."""
-    from live2d_sync.export import write_track
-    from live2d_sync.lipsync import track_file
+    from live2d_sync.engine.formats import write_track
+    from live2d_sync.engine.lipsync import track_file
 
     track = track_file(speech_wav, 24, "rhubarb")
     write_track(track, tmp_path / "t.json", "json")

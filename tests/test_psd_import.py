@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from psd_tools import PSDImage
 
-from live2d_sync import cli_art
-from live2d_sync.character import check_character, load_character
-from live2d_sync.psd_import import PSDImportError, import_psd
-from live2d_sync.render import Compositor, over, premultiply, unpremultiply
-from live2d_sync.visemes import CANONICAL
+from live2d_sync.characters import cli as cli_art
+from live2d_sync.characters.character import check_character, load_character
+from live2d_sync.characters.psd_import import PSDImportError, import_psd
+from live2d_sync.characters.compositor import Compositor, over, premultiply, unpremultiply
+from live2d_sync.engine.visemes import CANONICAL
 
 PUPPET = Path(__file__).parent / "data" / "puppet.psd"
 

@@ -42,8 +42,8 @@ def pcm16_chunks(path, chunk_ms=20):
 
 def expected_frames(path=CLIP, fmt_fps=24, mouth_set="canonical"):
     """The entries of `export --format frames` for the file."""
-    from live2d_sync.export import format_track
-    from live2d_sync.lipsync import track_file
+    from live2d_sync.engine.formats import format_track
+    from live2d_sync.engine.lipsync import track_file
     return json.loads(format_track(track_file(path, fps=fmt_fps, mouth_set=mouth_set), "frames"))["frames"]
 
 
@@ -96,7 +96,7 @@ def visemes(events):
 
 def test_ready_describes_the_stream(srv):
     """ready carries protocol, fps, mouth set, its visemes and the engine's lookahead."""
-    from live2d_sync.lipsync import LipSync
+    from live2d_sync.engine.lipsync import LipSync
     rate, chunks = pcm16_chunks(CLIP)
     ready, events = run(publish(f"{srv.ws_url}/v1/stream?room=ready", {"type": "hello", "sample_rate": rate}, []))
     assert ready["protocol"] == 1 and ready["fps"] == 24 and ready["mouth_set"] == "canonical"
@@ -134,7 +134,7 @@ def test_stream_independent_of_message_sizes(srv):
 def test_f32_48k_stream_matches_offline(srv):
     """An f32 stream at 48 kHz (a browser's rate) equals the offline track of the same samples."""
     import soxr
-    from live2d_sync.lipsync import track_samples
+    from live2d_sync.engine.lipsync import track_samples
     x, rate = sf.read(str(CLIP), dtype="float32")
     x48 = soxr.resample(x, rate, 48000).astype(np.float32)
     chunks = [x48[i:i + 960].astype("<f4").tobytes() for i in range(0, len(x48), 960)]
@@ -255,7 +255,7 @@ def test_cli_stream_file(srv):
 
 def test_cli_stream_raw_stdin(srv):
     """`stream --file - --raw-rate` streams raw PCM from a pipe (a TTS engine) as it arrives."""
-    from live2d_sync.lipsync import track_samples
+    from live2d_sync.engine.lipsync import track_samples
     x, rate = sf.read(str(CLIP2), dtype="int16")
     out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "pipe", "--file", "-",
                           "--raw-rate", str(rate), "--url", srv.http_url, "--json"], input=x.astype("<i2").tobytes(),
@@ -307,8 +307,8 @@ def http(srv_or_url, path, data=None, headers=None, method=None):
 @pytest.mark.parametrize("fmt", ["json", "tsv", "xml", "dat", "frames"])
 def test_export_endpoint_formats(srv, fmt):
     """POST /v1/export returns what `export` writes for the same file, in each format."""
-    from live2d_sync.export import format_track
-    from live2d_sync.lipsync import track_file
+    from live2d_sync.engine.formats import format_track
+    from live2d_sync.engine.lipsync import track_file
     status, headers, body = http(srv, f"/v1/export?format={fmt}", CLIP.read_bytes(), method="POST")
     assert status == 200, body
     track = track_file(CLIP)

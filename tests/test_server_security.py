@@ -44,7 +44,7 @@ def clip_chunks(chunk_ms=20):
 
 
 def expected():
-    from live2d_sync.lipsync import track_file
+    from live2d_sync.engine.lipsync import track_file
     return [f.to_dict() for f in track_file(CLIP).frames]
 
 

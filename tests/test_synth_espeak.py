@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import tts_espeak as tts
+from live2d_sync.training.synth import espeak as tts
 
 try:
     VOICES = tts.list_voices()

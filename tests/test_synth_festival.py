@@ -1,4 +1,4 @@
-"""live2d_sync.tts: festival's other-language voices, their phone sets folded onto the mouth tables."""
+"""live2d_sync.training.synth.festival: festival's other-language voices, their phone sets folded onto the mouth tables."""
 from __future__ import annotations
 
 import subprocess
@@ -6,8 +6,8 @@ import subprocess
 import pytest
 import soundfile as sf
 
-from live2d_sync import tts
-from live2d_sync.visemes import JOINT, KNOWN_PHONES, SILENCE, joint_segments, split_phone
+from live2d_sync.training import synth as tts
+from live2d_sync.engine.visemes import JOINT, KNOWN_PHONES, SILENCE, joint_segments, split_phone
 
 
 def _phone_set(command: str) -> list[str]:
@@ -63,7 +63,7 @@ def test_sentences_a_voice_cannot_say_faithfully_are_dropped_not_fatal(tmp_path)
 def test_corpus_lists_dropped_renderings_and_does_not_retry_them(tmp_path, monkeypatch):
     """A corpus build keeps what a voice said faithfully, lists the rest in dropped.txt, and a
     rerun skips the listed ones instead of rendering them again."""
-    from live2d_sync import corpus
+    from live2d_sync.training import corpus
 
     text = tmp_path / "s.txt"
     text.write_text("a1\tThat came before my A B C's.\na2\tMy mom bought five blue pumpkins.\n")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import tts_kokoro as tk
+from live2d_sync.training.synth import kokoro as tk
 
 from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, build_engine_corpus, closure_margins
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from live2d_sync import tts_piper as tp
-from live2d_sync.visemes import KNOWN_PHONES, split_phone
+from live2d_sync.training.synth import piper as tp
+from live2d_sync.engine.visemes import KNOWN_PHONES, split_phone
 
 from synth_checks import CLOSURE_SENTENCE, assert_covers_the_file, build_engine_corpus, closure_margins
 

@@ -1,8 +1,8 @@
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from live2d_sync import timeline
-from live2d_sync.timeline import REST_CLASS, NoiseFilter, TimelineConfig
+from live2d_sync.engine import timeline
+from live2d_sync.engine.timeline import REST_CLASS, NoiseFilter, TimelineConfig
 
 
 def _filter_hop_by_hop(labels, cfg, closed_index, chunks):

@@ -7,11 +7,11 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="training needs the 'train' extra")
 
-from live2d_sync.corpus import build_corpus, read_manifest  # noqa: E402
-from live2d_sync.lipsync import LipSync  # noqa: E402
-from live2d_sync.model import VisemeModel  # noqa: E402
-from live2d_sync.train import TrainConfig, _torch_model, export_onnx, train  # noqa: E402
-from live2d_sync.visemes import KNOWN_PHONES, SILENCE, read_phones, split_phone  # noqa: E402
+from live2d_sync.training.corpus import build_corpus, read_manifest  # noqa: E402
+from live2d_sync.engine.lipsync import LipSync  # noqa: E402
+from live2d_sync.engine.model import VisemeModel  # noqa: E402
+from live2d_sync.training.train import TrainConfig, _torch_model, export_onnx, train  # noqa: E402
+from live2d_sync.engine.visemes import KNOWN_PHONES, SILENCE, read_phones, split_phone  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -98,8 +98,8 @@ def test_shipped_model_metadata():
 def test_label_jitter_moves_boundaries_within_bounds():
     """Jittered labels keep the phone order, move each boundary by at most the jitter, and
     leave a closure's edges where they are."""
-    from live2d_sync.features import FeatureConfig
-    from live2d_sync.train import CLOSED_CLASS, _labels
+    from live2d_sync.engine.features import FeatureConfig
+    from live2d_sync.training.train import CLOSED_CLASS, _labels
 
     phones = [(0.0, 0.1, "sil"), (0.1, 0.16, "M"), (0.16, 0.3, "AA1"), (0.3, 0.36, "T"), (0.36, 0.5, "sil")]
     exact = _labels(phones, 50, FeatureConfig())
@@ -120,8 +120,8 @@ def test_fine_tuning_starts_from_the_shipped_models_members_exactly(tmp_path):
     """The shipped ensemble splits into member models whose torch weights give its probabilities."""
     from dataclasses import replace
 
-    from live2d_sync.model import shipped_model_path
-    from live2d_sync.train import onnx_architecture, split_ensemble, state_from_onnx
+    from live2d_sync.engine.model import shipped_model_path
+    from live2d_sync.training.train import onnx_architecture, split_ensemble, state_from_onnx
 
     path = shipped_model_path()
     shipped = VisemeModel(path)
@@ -148,7 +148,7 @@ def test_fine_tuning_starts_from_the_shipped_models_members_exactly(tmp_path):
 
 def test_phone_labels_follow_the_phones():
     """The auxiliary head's targets: each hop's phone, silence for pauses and gaps."""
-    from live2d_sync.train import AUX_PHONES, _phone_labels
+    from live2d_sync.training.train import AUX_PHONES, _phone_labels
 
     phones = [(0.0, 0.05, "sil"), (0.05, 0.10, "P"), (0.10, 0.20, "AA1"), (0.25, 0.30, "T")]
     got = [AUX_PHONES[i] for i in _phone_labels(phones, 32, TrainConfig().features)]
@@ -161,7 +161,7 @@ def test_phone_labels_follow_the_phones():
 
 def test_fine_tune_with_phone_head_and_mean_normalisation(tiny_corpus, tmp_path):
     """Mean normalisation starts from the training voices' mean; fine-tuning keeps the model's settings."""
-    from live2d_sync.features import FeatureConfig
+    from live2d_sync.engine.features import FeatureConfig
 
     cfg = TrainConfig(hidden_size=16, epochs=1, steps_per_epoch=2, batch_size=2, seq_hops=200, workers=0,
                       threads=1, val_sentences=0.5, aux_phone_weight=0.5, features=FeatureConfig(cmn_ms=2000))
@@ -217,7 +217,7 @@ def _probs(path, x):
 
 def test_ensemble_averages_its_members_and_streams_like_one_model(two_tiny_models, tmp_path, speech_16k):
     """An ensemble's output is its members' mean; the engine streams it as it streams one model."""
-    from live2d_sync.train import ensemble_onnx
+    from live2d_sync.training.train import ensemble_onnx
 
     a, b = two_tiny_models
     out = tmp_path / "ens.onnx"
@@ -240,7 +240,7 @@ def test_ensemble_averages_its_members_and_streams_like_one_model(two_tiny_model
         train([], tmp_path / "x.onnx", TrainConfig(), init=out)
     # Split again (the two share their start's normalisation, which the file stores once),
     # each member gives its model's probabilities.
-    from live2d_sync.train import split_ensemble
+    from live2d_sync.training.train import split_ensemble
     for original, member in zip((a, b), split_ensemble(out, tmp_path / "split")):
         np.testing.assert_allclose(_probs(member, x), _probs(original, x), atol=1e-6)
 
@@ -250,7 +250,7 @@ def test_weight_average_of_fine_tunes(two_tiny_models, tiny_corpus, tmp_path):
     import onnx
     from onnx import numpy_helper
 
-    from live2d_sync.train import average_onnx
+    from live2d_sync.training.train import average_onnx
 
     a, b = two_tiny_models
     out = tmp_path / "soup.onnx"
@@ -269,7 +269,7 @@ def test_weight_average_of_fine_tunes(two_tiny_models, tiny_corpus, tmp_path):
 
 def test_vocal_tract_perturbation_changes_features_not_labels(tiny_corpus):
     """With VTLP on, a training sequence hears another vocal tract: same labels, other features."""
-    from live2d_sync.train import _Examples
+    from live2d_sync.training.train import _Examples
 
     corpora = [(tiny_corpus, r["id"]) for r in read_manifest(tiny_corpus)]
     made = {}
@@ -306,8 +306,8 @@ def test_fine_tune_from_a_checkpoint_keeps_its_settings(tiny_corpus, tmp_path):
 
 def test_frequency_masking_changes_the_spectrum_not_the_labels(tiny_corpus):
     """With --mel-gap-prob the training features lose a band's detail; labels and energy stay."""
-    from live2d_sync.features import LOG_ENERGY_INDEX
-    from live2d_sync.train import _Examples
+    from live2d_sync.engine.features import LOG_ENERGY_INDEX
+    from live2d_sync.training.train import _Examples
 
     corpora = [(tiny_corpus, r["id"]) for r in read_manifest(tiny_corpus)]
     # Sequences longer than any example: padded, never cut, so both runs draw the same audio.
@@ -327,7 +327,7 @@ def test_dropout_changes_training_not_the_exported_model(tiny_corpus, tmp_path):
     train([tiny_corpus], plain, cfg, name="plain", log=lambda *_: None)
     train([tiny_corpus], dropped, replace(cfg, dropout=0.5), name="dropped", log=lambda *_: None)
     a, b = VisemeModel(plain), VisemeModel(dropped)
-    from live2d_sync.model import META_PREFIX
+    from live2d_sync.engine.model import META_PREFIX
 
     recorded = json.loads(b._session.get_modelmeta().custom_metadata_map[META_PREFIX + "train_config"])
     assert recorded["dropout"] == 0.5
@@ -341,7 +341,7 @@ def test_dropout_changes_training_not_the_exported_model(tiny_corpus, tmp_path):
 
 def test_soft_loss_on_one_hot_teacher_equals_the_weighted_label_loss():
     """A teacher as sure as the labels teaches exactly what the labels do, closure weights included."""
-    from live2d_sync.train import _soft_loss
+    from live2d_sync.training.train import _soft_loss
 
     g = torch.Generator().manual_seed(0)
     logits = torch.randn(2, 30, 12, generator=g)
@@ -355,8 +355,8 @@ def test_soft_loss_on_one_hot_teacher_equals_the_weighted_label_loss():
 
 def test_distillation_moves_the_student_towards_its_teacher(two_tiny_models, tiny_corpus, tmp_path):
     """Trained on a teacher's probabilities, a model ends nearer the teacher than trained on labels alone."""
-    from live2d_sync.features import compute_features
-    from live2d_sync.corpus import load_utterance
+    from live2d_sync.engine.features import compute_features
+    from live2d_sync.training.corpus import load_utterance
 
     _, start = two_tiny_models
     cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=40, batch_size=2, seq_hops=200, workers=0,
@@ -390,8 +390,8 @@ def test_a_teacher_that_describes_another_hop_is_refused(two_tiny_models, tiny_c
 
 def test_false_closure_loss_covers_only_the_hops_taken_for_closures():
     """The loss is -log(1 - P(closed)) over stop, nasal and F/V hops; other hops and padding add nothing."""
-    from live2d_sync.train import CLOSED_CLASS, CONFUSABLE_WITH_CLOSED, _false_closure_loss
-    from live2d_sync.visemes import N_JOINT
+    from live2d_sync.training.train import CLOSED_CLASS, CONFUSABLE_WITH_CLOSED, _false_closure_loss
+    from live2d_sync.engine.visemes import N_JOINT
 
     g = torch.Generator().manual_seed(0)
     logits = torch.randn(2, 20, N_JOINT, generator=g)
@@ -405,9 +405,9 @@ def test_false_closure_loss_covers_only_the_hops_taken_for_closures():
 
 def test_false_closure_weight_makes_closures_unlikely_at_stops(two_tiny_models, tiny_corpus, tmp_path):
     """Fine-tuned with the false-closure loss, a model gives the closed mouth less weight at T, D, N, K, F, V."""
-    from live2d_sync.corpus import load_utterance
-    from live2d_sync.features import compute_features
-    from live2d_sync.train import CLOSED_CLASS, CONFUSABLE_WITH_CLOSED, _labels
+    from live2d_sync.training.corpus import load_utterance
+    from live2d_sync.engine.features import compute_features
+    from live2d_sync.training.train import CLOSED_CLASS, CONFUSABLE_WITH_CLOSED, _labels
 
     _, start = two_tiny_models
     cfg = TrainConfig(hidden_size=12, epochs=1, steps_per_epoch=60, batch_size=2, seq_hops=200, workers=0,
@@ -431,10 +431,10 @@ def test_false_closure_weight_makes_closures_unlikely_at_stops(two_tiny_models, 
 
 def test_snapped_training_labels_are_the_snapped_phones(tiny_corpus):
     """With --snap-closures-ms, training and validation labels come from the snapped phones, not the voice's own."""
-    from live2d_sync.align import snap_closures
-    from live2d_sync.corpus import load_utterance
-    from live2d_sync.features import FeatureConfig
-    from live2d_sync.train import _clean_set, _labels
+    from live2d_sync.training.align import snap_closures
+    from live2d_sync.training.corpus import load_utterance
+    from live2d_sync.engine.features import FeatureConfig
+    from live2d_sync.training.train import _clean_set, _labels
 
     fc = FeatureConfig()
     changed = 0
@@ -464,7 +464,7 @@ def _vowel(f0_hz: float, formant_hz: float, seconds: float = 1.0, sr: int = 1600
 
 def test_revoice_moves_pitch_and_formants_apart_and_keeps_the_length():
     pytest.importorskip("pyworld")
-    from live2d_sync.augment import WORLD_FRAME_MS, import_pyworld, revoice
+    from live2d_sync.training.augment import WORLD_FRAME_MS, import_pyworld, revoice
 
     pyworld = import_pyworld()
     sr = 16000
@@ -496,7 +496,7 @@ def test_revoiced_corpus_keeps_the_labels_and_the_closures(tiny_corpus, tmp_path
     pytest.importorskip("pyworld")
     import soundfile as sf
 
-    from live2d_sync.corpus import REVOICE_F0_RATIO, revoice_corpus, revoice_draw
+    from live2d_sync.training.corpus import REVOICE_F0_RATIO, revoice_corpus, revoice_draw
 
     src = read_manifest(tiny_corpus)[:4]
     out = tmp_path / "rv"
@@ -537,7 +537,7 @@ def test_revoice_skips_a_broken_rendering_and_names_it(tiny_corpus, tmp_path):
     pytest.importorskip("pyworld")
     import shutil
 
-    from live2d_sync.corpus import revoice_corpus, write_manifest
+    from live2d_sync.training.corpus import revoice_corpus, write_manifest
 
     src = tmp_path / "src"
     src.mkdir()

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from live2d_sync import visemes as V
+from live2d_sync.engine import visemes as V
 
 
 def names(label, dur=0.1, mouth_set="canonical"):

@@ -21,7 +21,7 @@ from typing import Iterable
 
 import numpy as np
 
-from live2d_sync.visemes import CANONICAL, MOUTH_SETS, PRESTON_BLAIR, RHUBARB, canonical_to
+from live2d_sync.engine.visemes import CANONICAL, MOUTH_SETS, PRESTON_BLAIR, RHUBARB, canonical_to
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 TOML_NAME = "character.toml"
@@ -224,7 +224,7 @@ class Character:
 
 def character_dirs() -> list[Path]:
     """Folders searched for characters by name: the repo's ``art/``, then $LIVE2D_SYNC_ART."""
-    dirs = [Path(__file__).resolve().parents[1] / "art"]
+    dirs = [Path(__file__).resolve().parents[2] / "art"]
     for d in os.environ.get(ART_ENV, "").split(os.pathsep):
         if d.strip():
             dirs.append(Path(d).expanduser())

@@ -9,7 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from live2d_sync.cli import FPS_CHOICES, MOUTH_SETS  # one definition, the engine's
+from live2d_sync.engine.lipsync import SUPPORTED_FPS as FPS_CHOICES
+from live2d_sync.engine.visemes import MOUTH_SETS
 
 
 def _fail(msg: str) -> int:
@@ -19,12 +20,12 @@ def _fail(msg: str) -> int:
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     """Exceptions whose message is the whole story for a user: print it, no traceback."""
-    from live2d_sync.character import CharacterError
-    from live2d_sync.plot import PlotError
-    from live2d_sync.render import RenderError
+    from live2d_sync.characters.character import CharacterError
+    from live2d_sync.characters.plot import PlotError
+    from live2d_sync.characters.compositor import RenderError
     errs: list[type[BaseException]] = [CharacterError, PlotError, RenderError, FileNotFoundError]
     try:
-        from live2d_sync.audio import AudioError
+        from live2d_sync.engine.audio import AudioError
         errs.append(AudioError)
     except ImportError:
         pass
@@ -39,8 +40,8 @@ def _add_art_dirs(p: argparse.ArgumentParser) -> None:
 # --- render -------------------------------------------------------------------------------
 
 def cmd_render(args) -> int:
-    from live2d_sync.character import DEFAULT_CHARACTER, load_character
-    from live2d_sync.render import output_kind, render_track
+    from live2d_sync.characters.character import DEFAULT_CHARACTER, load_character
+    from live2d_sync.characters.compositor import output_kind, render_track
     try:
         kind = output_kind(args.output)
         character = load_character(args.character or DEFAULT_CHARACTER, args.art_dir)
@@ -48,7 +49,7 @@ def cmd_render(args) -> int:
         if not src.exists():
             return _fail(f"{src}: no such file")
         if src.suffix.lower() == ".json":
-            from live2d_sync.plot import read_json_track
+            from live2d_sync.characters.plot import read_json_track
             jt = read_json_track(src, args.audio)
             fps = args.fps
             frames = jt.frames(fps)
@@ -60,7 +61,7 @@ def cmd_render(args) -> int:
                                   mouth_set=jt.mouth_set, background=args.background,
                                   progress=None if not args.quiet else False)
         else:
-            from live2d_sync.lipsync import track_file
+            from live2d_sync.engine.lipsync import track_file
             try:
                 track = track_file(src, args.fps, args.mouth_set, args.model)
             except ValueError as e:  # AudioError and the engine's own argument checks
@@ -80,8 +81,8 @@ def cmd_render(args) -> int:
 # --- plot ---------------------------------------------------------------------------------
 
 def cmd_plot(args) -> int:
-    from live2d_sync.character import DEFAULT_CHARACTER, load_character
-    from live2d_sync.plot import plot_track, read_json_track
+    from live2d_sync.characters.character import DEFAULT_CHARACTER, load_character
+    from live2d_sync.characters.plot import plot_track, read_json_track
     try:
         track = read_json_track(args.track, args.audio)
         character = load_character(args.character or DEFAULT_CHARACTER, args.art_dir)
@@ -100,7 +101,7 @@ def cmd_plot(args) -> int:
 # --- character ----------------------------------------------------------------------------
 
 def cmd_character_check(args) -> int:
-    from live2d_sync.character import check_character, describe
+    from live2d_sync.characters.character import check_character, describe
     report = check_character(args.path, args.art_dir)
     where = report.path.parent if report.path is not None else args.path
     for e in report.errors:
@@ -123,7 +124,7 @@ def cmd_character_check(args) -> int:
 
 
 def cmd_character_import(args) -> int:
-    from live2d_sync.psd_import import PSDImportError, import_psd
+    from live2d_sync.characters.psd_import import PSDImportError, import_psd
     out = Path(args.output) if args.output else Path(Path(args.psd).stem)
     try:
         r = import_psd(args.psd, out, force=args.force, max_output_px=args.max_size, sheet=not args.no_sheet)
@@ -144,7 +145,7 @@ def cmd_character_import(args) -> int:
 
 
 def cmd_character_list(args) -> int:
-    from live2d_sync.character import DEFAULT_CHARACTER, character_dirs, list_characters
+    from live2d_sync.characters.character import DEFAULT_CHARACTER, character_dirs, list_characters
     names = list_characters(args.art_dir)
     for n in names:
         print(f"{n}{'  (default)' if n == DEFAULT_CHARACTER else ''}")
@@ -155,8 +156,8 @@ def cmd_character_list(args) -> int:
 
 
 def cmd_character_sheet(args) -> int:
-    from live2d_sync.character import load_character
-    from live2d_sync.plot import contact_sheet
+    from live2d_sync.characters.character import load_character
+    from live2d_sync.characters.plot import contact_sheet
     try:
         c = load_character(args.path, args.art_dir)
         out = Path(args.output) if args.output else c.root / "sheet.png"
@@ -164,6 +165,18 @@ def cmd_character_sheet(args) -> int:
     except _user_errors() as e:
         return _fail(str(e))
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_character_draw(args) -> int:
+    from live2d_sync.characters.art import BUILDERS, draw
+    try:
+        dirs = draw(args.names, args.output)
+    except ValueError as e:
+        return _fail(f"{e}; the shipped characters are {', '.join(BUILDERS)}")
+    for d in dirs:
+        size_kb = sum(f.stat().st_size for f in d.rglob("*.png")) / 1024
+        print(f"wrote {d} ({size_kb:.0f} KB of PNG)")
     return 0
 
 
@@ -198,7 +211,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_art_dirs(p)
     p.set_defaults(func=cmd_plot)
 
-    c = sub.add_parser("character", help="characters: check, import a PSD, list, contact sheet")
+    c = sub.add_parser("character", help="characters: check, import a PSD, list, contact sheet, draw the shipped art")
     csub = c.add_subparsers(dest="character_command", required=True, metavar="ACTION")
     k = csub.add_parser("check", help="validate a character; names every missing file, bad size or unknown viseme")
     k.add_argument("path", help="character name, folder or character.toml")
@@ -220,4 +233,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("-o", "--output", help="PNG to write (default: <character folder>/sheet.png)")
     _add_art_dirs(s)
     s.set_defaults(func=cmd_character_sheet)
+    d = csub.add_parser("draw", help="draw the shipped characters' art from code (layers, mouths, character.toml, sheet)")
+    d.add_argument("names", nargs="*", help="characters to draw (default: mochi and nova)")
+    d.add_argument("-o", "--output", default="art", help="art folder to write into (default: ./art)")
+    d.set_defaults(func=cmd_character_draw)
 

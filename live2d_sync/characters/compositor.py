@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from live2d_sync.character import Character, Sprite
+from live2d_sync.characters.character import Character, Sprite
 
 VIDEO_ALPHA_SUFFIXES = {".webm", ".mov"}
 VIDEO_SUFFIXES = {".mp4", ".mkv", ".m4v"} | VIDEO_ALPHA_SUFFIXES

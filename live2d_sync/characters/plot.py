@@ -18,9 +18,9 @@ from typing import Sequence
 
 import numpy as np
 
-from live2d_sync.character import (SET_LABELS, Character, guess_mouth_set, key_label, parse_viseme,
+from live2d_sync.characters.character import (SET_LABELS, Character, guess_mouth_set, key_label, parse_viseme,
                                    to_canonical)
-from live2d_sync.visemes import CANONICAL, MOUTH_SETS
+from live2d_sync.engine.visemes import CANONICAL, MOUTH_SETS
 
 # One colour per canonical viseme, so a Rhubarb or Preston Blair track is coloured by the shape
 # it shows; rest is grey and the closed M dark so pauses and closures stand out.
@@ -146,7 +146,7 @@ def _color(value: str, mouth_set: str | None) -> str:
 
 def _load_wave(path: Path, sample_rate: int = 8000) -> np.ndarray:
     try:
-        from live2d_sync.audio import load_audio
+        from live2d_sync.engine.audio import load_audio
     except ImportError:
         load_audio = None
     if load_audio is not None:
@@ -231,7 +231,7 @@ def plot_track(track: JsonTrack, out: str | Path, character: Character | None = 
     ax_m.set_yticks([])
     ax_m.set_xlabel("time (s)")
     if character is not None and track.cues:
-        from live2d_sync.render import Compositor
+        from live2d_sync.characters.compositor import Compositor
         comp = Compositor(character, mouth_set=track.mouth_set)
         thumb_px = 80
         fig.canvas.draw()
@@ -281,7 +281,7 @@ def contact_sheet(character: Character, out: str | Path, cols: int = 6, thumb_px
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from live2d_sync.render import Compositor
+    from live2d_sync.characters.compositor import Compositor
     comp = Compositor(character)
     order = {("canonical", n): i for i, n in enumerate(CANONICAL)}
     keys = sorted(character.mouths, key=lambda k: (order.get(k, 99), k))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from live2d_sync.character import (CheckReport, guess_mouth_set, check_character, key_label, parse_viseme)
+from live2d_sync.characters.character import (CheckReport, guess_mouth_set, check_character, key_label, parse_viseme)
 
 # Live rendering cost grows with pixels; Character Animator puppets are often 2000-4000 px,
 # far more than an overlay needs, so big canvases get a display scale (sprites stay full size).
@@ -280,14 +280,14 @@ def import_psd(psd_path: str | Path, out_dir: str | Path, *, force: bool = False
     report = check_character(out_dir)
     result = ImportResult(out_dir, list(sprites), layer_names, warnings, report)
     if sheet and report.character is not None:
-        from live2d_sync.plot import contact_sheet
+        from live2d_sync.characters.plot import contact_sheet
         contact_sheet(report.character, out_dir / "sheet.png")
     return result
 
 
 def _stack(images: list[np.ndarray], size) -> np.ndarray:
     """Straight-alpha images composited in order (first at the bottom)."""
-    from live2d_sync.render import over, premultiply, unpremultiply
+    from live2d_sync.characters.compositor import over, premultiply, unpremultiply
     acc = np.zeros((size[1], size[0], 4), np.float32)
     for img in images:
         over(acc, premultiply(img), 0, 0)

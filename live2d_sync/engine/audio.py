@@ -7,7 +7,11 @@ is chunked, so a file decoded in blocks and a live stream of the same samples gi
 """
 from __future__ import annotations
 
+import atexit
 import io
+import struct
+import warnings
+import weakref
 from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
@@ -27,6 +31,11 @@ SILENT_PEAK = 1e-4
 
 class AudioError(ValueError):
     """Audio that cannot be used; the message names the file and the problem."""
+
+
+class AudioWarning(UserWarning):
+    """Audio used as it is, with something its user should know (a truncated file); the
+    message names the file. Issued with :func:`warnings.warn`."""
 
 
 def check_sample_rate(sample_rate: int) -> int:
@@ -62,23 +71,49 @@ class Resampler:
         self.in_rate = check_sample_rate(in_rate)
         self.out_rate = out_rate
         self.delay_ms = resampler_delay_ms(self.in_rate, out_rate)
+        self._released = False
         self.reset()
+        if self._stream is not None:
+            _open_resamplers.add(self)
 
     def reset(self) -> None:
+        if self._released:
+            raise RuntimeError("resampler was released at interpreter exit")
         self._stream = (None if self.in_rate == self.out_rate else
                         soxr.ResampleStream(self.in_rate, self.out_rate, 1, dtype="float32",
                                             quality=RESAMPLE_QUALITY))
+
+    def release(self) -> None:
+        """Free the soxr resampler now; the object cannot be used after."""
+        self._released = True
+        self._stream = None
 
     def push(self, samples: np.ndarray, last: bool = False) -> np.ndarray:
         """(n,) float32 at ``in_rate`` -> (m,) float32 at ``out_rate``."""
         samples = np.ascontiguousarray(samples, dtype=np.float32)
         if self._stream is None:
+            if self._released:
+                raise RuntimeError("resampler was released at interpreter exit")
             return samples
         return self._stream.resample_chunk(samples, last=last)
 
 
-# libsndfile converts 16-bit PCM to float sample by sample, five times slower than numpy;
-# the value is the same either way (sample / 32768, exact in float32).
+# soxr's resamplers are nanobind objects. One still alive when the interpreter ends (held by a
+# daemon thread's frame, a module-level cache, or a cycle that outlives the last collection)
+# makes nanobind report it, and its type and every method (``process_float32``, ``clear``,
+# ...), as leaked. So every open one is released at exit, before the interpreter tears down.
+_open_resamplers: "weakref.WeakSet[Resampler]" = weakref.WeakSet()
+
+
+@atexit.register
+def _release_resamplers() -> None:
+    for r in list(_open_resamplers):
+        r.release()
+    _open_resamplers.clear()
+
+
+# 16-bit PCM is read as int16 and scaled here: libsndfile converts to float sample by sample,
+# far slower than numpy, and the value is the same either way (sample / 32768, exact in float32).
 _PCM16_TO_FLOAT = np.float32(1.0 / 32768.0)
 
 
@@ -140,6 +175,84 @@ def open_error(path: Path, e: Exception) -> AudioError:
     return AudioError(f"{path}: not readable audio ({reason})")
 
 
+# A data size of 0 or 0xFFFFFFFF (FFmpeg), or about 2 GiB (SoX: 0x7ffff000), is a writer's
+# placeholder for "length unknown" (a WAV written to a pipe), not a claim about the data.
+_WAV_SIZE_UNKNOWN = 0x7FFF0000
+
+
+def _wav_data_chunk(path: Path) -> tuple[int, int, int, int] | None:
+    """(data size the header declares, data bytes the file holds, byte rate, block align) of a
+    RIFF, RIFX or RF64 WAVE file; None for other files and for a size the writer left open."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(12)
+        if len(head) < 12 or head[:4] not in (b"RIFF", b"RIFX", b"RF64") or head[8:12] != b"WAVE":
+            return None
+        order = ">" if head[:4] == b"RIFX" else "<"
+        byte_rate = block_align = 0
+        ds64_data = None
+        pos = 12
+        for _ in range(64):  # the data chunk comes after a few small ones
+            f.seek(pos)
+            chunk = f.read(8)
+            if len(chunk) < 8:
+                return None
+            cid, n = chunk[:4], struct.unpack(order + "I", chunk[4:])[0]
+            if cid == b"ds64":
+                body = f.read(16)
+                if len(body) == 16:
+                    ds64_data = struct.unpack("<Q", body[8:])[0]
+            elif cid == b"fmt ":
+                body = f.read(14)
+                if len(body) == 14:
+                    byte_rate, block_align = struct.unpack(order + "IH", body[8:])
+            elif cid == b"data":
+                if n == 0xFFFFFFFF and ds64_data is not None:
+                    n = ds64_data
+                elif n == 0 or n >= _WAV_SIZE_UNKNOWN:
+                    return None
+                return n, size - (pos + 8), byte_rate, block_align
+            pos += 8 + n + (n & 1)
+    return None
+
+
+def _two_durations(a: float, b: float) -> tuple[str, str]:
+    """Two durations in seconds, with as many decimals (2 to 6) as it takes to tell them apart."""
+    d = 2
+    while d < 6 and f"{a:.{d}f}" == f"{b:.{d}f}":
+        d += 1
+    return f"{a:.{d}f}", f"{b:.{d}f}"
+
+
+def truncation_warning(path: Path, frames: int, rate: int) -> str | None:
+    """What to tell the user of a WAV whose header declares more audio than the file holds
+    (a copy cut short, or a header that claims too much), or None. ``frames``: what the
+    decoder reads from it (libsndfile stops at the file's end)."""
+    try:
+        found = _wav_data_chunk(path)
+    except (OSError, struct.error):
+        return None
+    if found is None:
+        return None
+    declared, held, byte_rate, block_align = found
+    if declared - held < max(1, block_align):
+        return None
+    if byte_rate:
+        header_s = declared / byte_rate
+    elif block_align:
+        header_s = declared // block_align / rate
+    else:
+        return None
+    says, holds = _two_durations(header_s, frames / rate)
+    return f"{path}: truncated: header says {says} s, file holds {holds} s; using what is there"
+
+
+def _finite(block: np.ndarray, path: Path) -> np.ndarray:
+    if not np.isfinite(block).all():
+        raise AudioError(f"{path}: contains NaN or infinite samples")
+    return block
+
+
 def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[int, Iterator[np.ndarray]]:
     """(native rate, iterator of mono float32 blocks) for any file soundfile or FFmpeg reads.
 
@@ -155,7 +268,12 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
             raise
         except Exception:
             raise open_error(path, e) from None
-    rate = info.samplerate
+    rate = _file_rate(path, info.samplerate)
+    # Only WAV headers are read here: libsndfile reads a cut-short file up to its end and says
+    # nothing.
+    note = truncation_warning(path, info.frames, rate)
+    if note:
+        warnings.warn(AudioWarning(note), stacklevel=2)
 
     def gen() -> Iterator[np.ndarray]:
         try:
@@ -166,7 +284,10 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
                         block = f.read(rate * block_s, dtype="int16").astype(np.float32)
                         block *= _PCM16_TO_FLOAT
                     else:
+                        # Integer PCM is always finite; float files can hold NaN or infinity.
                         block = f.read(rate * block_s, dtype="float32")
+                        if f.subtype in ("FLOAT", "DOUBLE"):
+                            _finite(block, path)
                     if not len(block):
                         break
                     yield to_mono(block)
@@ -175,7 +296,7 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
         except Exception as e:
             raise AudioError(f"{path}: decoding failed ({e})") from e
 
-    return _file_rate(path, rate), gen()
+    return rate, gen()
 
 
 def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
@@ -207,16 +328,18 @@ def _av_blocks(path: Path, block_s: int) -> tuple[int, Iterator[np.ndarray]]:
                     pending.append(a)
                     have += len(a)
                     if have >= rate * block_s:
-                        yield np.concatenate(pending)
+                        yield _finite(np.concatenate(pending), path)
                         pending, have = [], 0
             for out in resampler.resample(None):
                 pending.append(out.to_ndarray().reshape(-1).astype(np.float32))
+        except AudioError:
+            raise
         except Exception as e:
             raise AudioError(f"{path}: decoding failed ({e})") from e
         finally:
             container.close()
         if pending:
-            yield np.concatenate(pending)
+            yield _finite(np.concatenate(pending), path)
 
     return rate, gen()
 
@@ -250,8 +373,8 @@ def decode_audio_bytes(data: bytes, sample_rate: int = MODEL_SAMPLE_RATE, name: 
                 return load_audio(tmp.name, sample_rate)
             except AudioError as e:
                 raise AudioError(str(e).replace(tmp.name, name)) from None
-    rs = Resampler(check_sample_rate(rate), sample_rate)
-    out = np.concatenate([rs.push(to_mono(audio)), rs.push(np.zeros(0, np.float32), last=True)])
+    rs = Resampler(_file_rate(name, rate), sample_rate)
+    out = np.concatenate([rs.push(to_mono(_finite(audio, name))), rs.push(np.zeros(0, np.float32), last=True)])
     if not len(out):
         raise AudioError(f"{name}: contains no audio samples")
     return out

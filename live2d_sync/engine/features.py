@@ -21,8 +21,8 @@ N_STATIC = 14  # 13 MFCC + log-energy
 LOG_ENERGY_INDEX = 13
 # Floors keep log() finite on digital silence (-100 dB of a full-scale frame's energy).
 POWER_FLOOR = 1e-10
-# Frames per block of the static features: blocks of 64 to 512 frames ran equally fast, and
-# 128 keeps a thread's working arrays (:class:`_Scratch`) at 1.3 MB.
+# Frames per block of the static features: a cache-sized block (any size from 64 to 512 costs
+# the same), and 128 keeps a thread's working arrays (:class:`_Scratch`) at 1.3 MB.
 _BLOCK_FRAMES = 128
 # BLAS picks different kernels (and summation orders) for one row and for many, which would
 # make a value depend on the chunk it was computed in; matrix products therefore always run on
@@ -143,9 +143,10 @@ def dct_matrix(n_mfcc: int, n_mels: int) -> np.ndarray:
 class _Scratch:
     """Working arrays for one block of frames, reused from block to block.
 
-    Arrays allocated afresh for every block came from the kernel page by page each time (the
-    allocator hands large freed blocks back to it): half the features' CPU time went to page
-    faults. One set per thread, not per stream, so a server with a hundred streams keeps a few.
+    Arrays allocated afresh for every block come from the kernel page by page (the allocator
+    hands large freed blocks back to it), and those page faults cost more than the arithmetic
+    (see docs/experiments.md, feature extraction speed). One set per thread, not per stream,
+    so a server with a hundred streams keeps a few.
     """
 
     def __init__(self, win: int, n_fft: int, n_mels: int, n_mfcc: int):
@@ -249,7 +250,7 @@ class FeatureStream:
     def static_features(self, windows: np.ndarray) -> np.ndarray:
         """(n, win) windows -> (n, 14) statics, in cache-sized blocks.
 
-        An FFT over minutes of frames at once runs ~20x slower per frame than in blocks; rows
+        An FFT over minutes of frames at once runs far slower per frame than in blocks; rows
         are independent, so neither the blocks nor which stream a row came from change values
         (a batcher may stack many streams' windows into one call).
         """

@@ -33,7 +33,7 @@ NOISE_MARGIN_DB = 4.0
 # After this long below the silence level the LSTM starts afresh, as a new stream does (the
 # model trains on stream starts in silence, so a fresh state there is one it knows), and
 # cutting a file at its pauses lets the offline path run the pieces side by side through the
-# LSTM: half its CPU time on the export benchmark.
+# LSTM, far cheaper than one long sequence (see docs/experiments.md, export speed).
 STATE_RESET_QUIET_MS = 300
 # The offline path batches the pieces of this many hops of audio at a time (5 minutes: 3
 # MB of features), so memory stays flat on files of hours.
@@ -46,13 +46,8 @@ CALL_STEPS = 512
 
 
 # Every voice is brought to the level the model trained at: the loudest hop of its last few
-# seconds (dBFS of a 25 ms window's RMS after pre-emphasis) to the median of the training
-# voices' loudest hops after training's gain draws (-30.3 dBFS over 450 renderings of flite and
-# festival, festival's foreign voices and Piper, Piper counted twice as v4's fine-tune counts it;
-# gains drawn as training draws them; the voices' own levels are about
-# -22 and the gains -24 to +6 dB). The real clips peak at -6 to -34 at their own level; brought
-# to -30, they read 42.8 % closure precision at 65 % closure recall, against 41.1 left as they
-# are, and -28, -31, -34 and -38 read 42.7 to 43.1 (README: post-processing).
+# seconds (dBFS of a 25 ms window's RMS after pre-emphasis) to the median loudest hop of the
+# training voices after training's gain draws (see docs/experiments.md, voice level).
 VOICE_LEVEL_DBFS = -30.0
 # At most this much lift: past it the recording's own noise (16-bit quantisation alone at -96
 # dBFS) would be lifted into the range of speech.
@@ -65,7 +60,7 @@ def match_voice_level(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cf
     """Brings the voice's two level-dependent features to the level the model trained at.
 
     (n, dim) feature frames and (n,) the loudest and quietest log-energy of each frame's
-    window (:class:`~live2d_sync.timeline.VoiceLevel`) -> (n, dim): ``feats`` itself when
+    window (:class:`~live2d_sync.engine.timeline.VoiceLevel`) -> (n, dim): ``feats`` itself when
     nothing moves, else a new array. A gain on the audio adds its dB to every log-mel band, so
     to the log-energy and (times sqrt(n_mels), the orthonormal DCT's first row) to c0, and
     leaves the other cepstra and every delta as they were: this adds exactly that, without a
@@ -324,15 +319,15 @@ class LipSync:
 
     def _intensity(self, level: np.ndarray) -> np.ndarray:
         """(n, 2) log-energy and room floor of final hops (the quietest hop of the last 3 s, or
-        of the stream so far: a fixed stand-in such as the silence level let a noisy room's first
-        3 s read as a voice, 0.85-0.9 open at -50 dBFS) -> (n,) mouth opening, 0..1."""
+        of the stream so far, so a noisy room's first seconds do not read as a voice) -> (n,)
+        mouth opening, 0..1."""
         db = level[:, 0] * DB_PER_LOG
         if not len(db):
             return np.zeros(0, np.float32)
         decay = PEAK_DECAY_DB_PER_S * self.features_cfg.hop_ms / 1000.0
 
         # max(v, peak - decay) with the same arithmetic and ties, but without a builtin call
-        # per hop: the recursion is a Python step per hop, and this halves its cost.
+        # per hop: the recursion is a Python step per hop, so each call saved counts.
         def step(peak, v):
             return q if (q := peak - decay) > v else v
 
@@ -342,9 +337,9 @@ class LipSync:
             peaks = list(itertools.accumulate(db.tolist(), step, initial=self._peak_db))[1:]
         self._peak_db = peaks[-1]
         floor = level[:, 1] * DB_PER_LOG
-        # The peak never counts as lower than a voice over the room (VOICE_OVER_FLOOR_DB): without
-        # it, in a pause of 10-20 s the decaying peak sank to the room's level and the noise
-        # alone opened the mouth all the way (intensity 1.0 in silence).
+        # The peak never counts as lower than a voice over the room (VOICE_OVER_FLOOR_DB), so in
+        # a long pause the decaying peak cannot sink to the room's level and let noise alone
+        # open the mouth.
         peak = np.maximum(np.array(peaks), floor + VOICE_OVER_FLOOR_DB)
         # Fully shut at the range's bottom or just over the room's noise, whichever is higher.
         bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
@@ -618,6 +613,10 @@ def track_file(path: str | Path, fps: int = 24, mouth_set: str = "canonical", mo
             yield b
         if ls.duration_ms == 0:
             raise AudioError(f"{path}: contains no audio samples")
+        # Before the silence check: one sample is too short to say anything of, silent or not.
+        if n_output_frames(ls.duration_ms, fps) == 0:
+            raise AudioError(f"{path}: too short: {ls.duration_ms:.1f} ms of audio; one frame at "
+                             f"{fps} fps needs more than {500 / fps:.1f} ms")
         if check_silent and peak[0] < SILENT_PEAK:
             raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak[0], 1e-12)):.0f} dBFS); "
                              "there is no voice to follow")

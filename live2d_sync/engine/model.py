@@ -40,7 +40,7 @@ class ModelInfo:
 
 
 def shipped_model_path() -> Path:
-    return Path(str(resources.files("live2d_sync") / "models" / SHIPPED_MODEL))
+    return Path(str(resources.files("live2d_sync.engine") / "models" / SHIPPED_MODEL))
 
 
 class VisemeModel:

@@ -9,7 +9,8 @@ it is. The passes, in order:
 2. :class:`NoiseFilter` (hops): a new shape is taken only once it has held for a few hops.
 3. :class:`MinimumHold` (output frames): a shape, once shown, stays for a minimum time.
 
-Resampling from 100 Hz hops to the output rate sits between 2 and 3 (in :mod:`lipsync`).
+Resampling from 100 Hz hops to the output rate sits between 2 and 3 (in
+:mod:`live2d_sync.engine.lipsync`).
 """
 from __future__ import annotations
 
@@ -25,9 +26,8 @@ DB_PER_LOG = 10.0 / np.log(10.0)
 # A voice is at least this much louder than its room: a window whose loudest hop is less than
 # this over its quietest holds no voice, only the room.
 VOICE_OVER_FLOOR_DB = 20.0
-# The noise filter decides fewer pending hops than this in a loop (a live stream's few per
-# push: the array form's dozen numpy calls cost 15 us there), more with arrays (a file's
-# blocks: the loop was the slowest pass of an export).
+# The noise filter decides fewer pending hops than this in a Python loop (a live push's few
+# hops, where a dozen numpy calls cost more), more with arrays (a file's blocks of thousands).
 _LOOP_HOPS = 64
 
 
@@ -36,20 +36,13 @@ class TimelineConfig:
     rest_on_silence: bool = True
     # Frame energy below this (log of the summed squared samples of a 25 ms window, after
     # pre-emphasis) is below any voice: -65 dBFS RMS is quieter than breath noise on a close mic
-    # and louder than digital silence, so only true silence and very quiet rooms fall under it.
-    # At -60 it scored lower on real speech on every measure, before silence was also read
-    # against the voice (below); now the two read within 0.1 (README: post-processing).
+    # and louder than digital silence, so only true silence and very quiet rooms fall under it
+    # (see docs/experiments.md, silence level).
     silence_log_energy: float = float(np.log(400 * (10 ** (-65 / 20)) ** 2))
-    # A quiet voice's silence is quieter still. Recorded 20 dB under the level of the real
-    # clips the defaults were read on (a mic with its gain low, a quiet voice line), a voice's
-    # closures and weak consonants fall under the fixed level, and the mouth lost more than
-    # half of its closures (closed R±1 29.5 % against 66.1; 30 dB under, 0.8 %). So where the
-    # last ``voice_window_ms`` held a voice, a hop is silence only when it is also this far
-    # under that voice's loudest hop. For the real clips' voices (loudest hops mostly at -10 to
-    # -22 dBFS) that is -65 to -77 dBFS in speech, near the fixed level, and their scores move
-    # by 0.1 point; at 45 dB a voice 20 dB quieter kept fewer closures (R±1 58.5 % against 60.4,
-    # read with this pass alone), 55 and 65 read alike (README: post-processing). 0 keeps the
-    # fixed level alone.
+    # A quiet voice's closures and weak consonants fall under the fixed level, so where the
+    # last ``voice_window_ms`` held a voice, a hop is silence only when it is also this many dB
+    # under that voice's loudest hop; for voices at ordinary levels that is near the fixed
+    # level. 0 keeps the fixed level alone (see docs/experiments.md, silence level).
     silence_below_voice_db: int = 55
     # The voice's level is its loudest hop over this window and the room's its quietest. Long
     # enough to hold a phrase's loudest syllable through its closures and pauses, and to span a
@@ -72,9 +65,9 @@ class TimelineConfig:
     closed_filter_hops: int = 2
     min_hold: bool = True
     # Shapes shorter than about 50 ms read as flicker. At 12 and 24 fps one frame already lasts
-    # that long, so the hold acts at 30 fps (2 frames) and 60 fps (3). The paper's 2 frames at
-    # 24 fps (83 ms) cost 4 points of strict accuracy on real speech here
-    # (README: post-processing), delaying the shape after every short one.
+    # that long, so the hold acts at 30 fps (2 frames) and 60 fps (3). The paper's longer hold
+    # (2 frames at 24 fps, 83 ms) delays the shape after every short one (see
+    # docs/experiments.md, minimum hold).
     min_hold_ms: int = 50
     # A closure may cut a hold short: a lips-together frame is worth more than a steady frame.
     closed_breaks_hold: bool = True
@@ -106,8 +99,8 @@ def window_extremes(values: np.ndarray, w: int, fn: np.ufunc) -> np.ndarray:
 
 
 # A stream's pushes of up to this many hops go through monotonic queues (a few Python steps a
-# hop: a live push of 2 hops cost 37 us with a numpy pass over each 3 s window, 11 us so);
-# longer runs, a file's blocks, through window_extremes.
+# hop, cheaper for a live push of 2 hops than a numpy pass over each 3 s window); longer runs,
+# a file's blocks, through window_extremes (see docs/experiments.md, streaming passes).
 _QUEUE_HOPS = 64
 
 

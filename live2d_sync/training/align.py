@@ -8,11 +8,10 @@ the labelled one it is matched to. Used to label recordings nobody aligned, such
 reading the prompts in their own voice, from a synthetic rendition with exact timings.
 
 A synthesizer's timings are exact for its own segmentation, but each voice's database was cut
-by its own conventions: measured on the corpora (medians, README), a diphone voice's P begins
-about 10 ms before the sound stops and ends 15-18 ms after the burst, a statistical voice's B
-begins 22 ms early and its P ends 30 ms late, and the neural voice's P begins 8 ms late. The lips close when the sound stops and open at the burst,
-so :func:`snap_closures` moves each closed-mouth phone's edges to those moments when the audio
-shows them clearly, and every voice teaches the same closure.
+by its own conventions, so closures begin and end up to tens of ms away from the sound (see
+docs/experiments.md, closure boundaries). The lips close when the sound stops and open at the
+burst, so :func:`snap_closures` moves each closed-mouth phone's edges to those moments when the
+audio shows them clearly, and every voice teaches the same closure.
 """
 from __future__ import annotations
 
@@ -20,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .features import FeatureConfig, compute_features
-from .visemes import CLOSED_PHONES, SILENCE, Phone, split_phone
+from live2d_sync.engine.features import FeatureConfig, compute_features
+from live2d_sync.engine.visemes import CLOSED_PHONES, SILENCE, Phone, split_phone
 
 # Cepstra without c0 (loudness) and without deltas: the spectral shape is what two voices saying
 # the same phone share; per-utterance normalisation removes each voice's own average timbre.
@@ -91,10 +90,10 @@ def label_own_recordings(recordings_dir: str | Path, reference_corpus: str | Pat
     """
     import soundfile as sf
 
-    from .audio import load_audio
+    from live2d_sync.engine.audio import load_audio
     from .corpus import load_utterance, read_manifest, write_manifest
-    from .export import find_audio
-    from .visemes import write_phones
+    from live2d_sync.engine.batch import find_audio
+    from live2d_sync.engine.visemes import write_phones
 
     ref_rows = read_manifest(reference_corpus)
     by_sentence: dict[str, list[dict]] = {}

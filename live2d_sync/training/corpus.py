@@ -19,8 +19,8 @@ import numpy as np
 import soundfile as sf
 import soxr
 
-from . import tts
-from .visemes import read_phones, write_phones
+from live2d_sync.training import synth as tts
+from live2d_sync.engine.visemes import read_phones, write_phones
 
 CORPUS_SAMPLE_RATE = 16000
 DROPPED_FILE = "dropped.txt"
@@ -36,7 +36,7 @@ REVOICED_COLUMNS = MANIFEST_COLUMNS + ("source_id",)
 FLITE_VARIANTS = ((100, 100), (80, 100), (125, 100), (100, 85), (100, 120), (112, 110), (90, 92))
 FESTIVAL_DIPHONE_VARIANTS = ((100, 100), (85, 100), (118, 100))
 ESPEAK_VARIANTS = ((100, 100), (80, 90), (120, 110), (110, 70), (90, 130))
-# Piper has no pitch control; its prosody noise varies per sentence instead (see tts_piper).
+# Piper has no pitch control; its prosody noise varies per sentence instead (see synth.piper).
 PIPER_VARIANTS = ((100, 100), (85, 100), (115, 100), (125, 100), (92, 100))
 # Kokoro has a speed control and no pitch control either. Each sentence is read by one of its
 # voices (drawn per sentence, as espeak's speaker variants are): a neural voice renders at
@@ -99,11 +99,11 @@ def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple
     if "festival-foreign" in engines and have["festival-foreign"]:
         plan += fixed("festival-foreign", tts.installed_foreign_voices(), FESTIVAL_DIPHONE_VARIANTS)
     if "espeak" in engines and have["espeak"]:
-        from . import tts_espeak
+        from live2d_sync.training.synth import espeak as tts_espeak
         plan += [("espeak", v, ESPEAK_VARIANTS, tuple(v + s for s in ESPEAK_SPEAKERS))
                  for v in tts_espeak.list_voices() if "+" not in v]
     if have["piper"] and ("piper" in engines or "piper-accents" in engines):
-        from . import tts_piper
+        from live2d_sync.training.synth import piper as tts_piper
         voices = tts_piper.installed_voices()
         if "piper" in engines:
             plan += fixed("piper", voices, PIPER_VARIANTS)
@@ -111,7 +111,7 @@ def voice_plan(engines: tuple[str, ...] = ENGINES) -> list[tuple[str, str, tuple
             plan += fixed("piper-accents", [f"{v}+{a}" for v in voices for a in tts_piper.PIPER_ACCENTS],
                           PIPER_VARIANTS)
     if "kokoro" in engines and have["kokoro"]:
-        from . import tts_kokoro
+        from live2d_sync.training.synth import kokoro as tts_kokoro
         plan.append(("kokoro", "", KOKORO_VARIANTS, tts_kokoro.VOICES))
     return plan
 
@@ -197,7 +197,7 @@ def _write_dropped(path: Path, dropped: set[str]) -> None:
 
 
 def read_dropped(corpus_dir: str | Path) -> set[str]:
-    """Ids of renderings a voice could not say faithfully (see tts.festival_batch)."""
+    """Ids of renderings a voice could not say faithfully (see synth.festival.festival_batch)."""
     path = Path(corpus_dir) / DROPPED_FILE
     return set(path.read_text().split()) if path.exists() else set()
 
@@ -217,8 +217,8 @@ def build_corpus(text_file: str | Path, out_dir: str | Path, *, variants_per_voi
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     done = {r["id"]: r for r in read_manifest(out)} if (out / "manifest.tsv").exists() else {}
-    # Sentences a voice could not say faithfully (see tts.festival_batch), kept so a rerun
-    # does not try them again.
+    # Sentences a voice could not say faithfully (see synth.festival.festival_batch), kept so a
+    # rerun does not try them again.
     dropped_file = out / DROPPED_FILE
     dropped = read_dropped(out)
     jobs_list = []
@@ -266,7 +266,8 @@ REVOICE_F0_RANGE = (0.6, 1.5)
 
 def revoice_draw(uid: str, seed: int = 0) -> tuple[float, float, float]:
     """(pitch ratio, formant ratio, intonation range) for one rendering, the same on a rerun."""
-    # Seed 0 draws from the rendering's id alone: the draws the README's measurements used.
+    # Seed 0 draws from the rendering's id alone, so the default reproduces the revoiced
+    # corpora of docs/experiments.md.
     key = zlib.crc32(uid.encode())
     rng = np.random.default_rng(key if seed == 0 else [key, seed])
     lo, hi = REVOICE_F0_RATIO

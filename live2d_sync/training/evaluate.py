@@ -1,7 +1,8 @@
 """Scoring tracks against phone-level truth, the way the project's quality targets are read.
 
 Both tracks are sampled at output frame centres ``(k + 0.5) / fps``; the truth's phones become
-mouths by the tables of :mod:`visemes`. Measures per clip and pooled over frames:
+mouths by the tables of :mod:`live2d_sync.engine.visemes`. Measures per clip and pooled over
+frames:
 
 * strict: share of frames where prediction == truth;
 * tol1: frame k counts if the prediction equals the truth at k-1, k or k+1;
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .corpus import read_manifest
-from .visemes import (CLOSED, MOUTH_SETS, frame_centres_s, joint_segments, joint_to_names,
+from live2d_sync.engine.visemes import (CLOSED, MOUTH_SETS, frame_centres_s, joint_segments, joint_to_names,
                       n_output_frames, read_phones, sample_segments)
 
 METRICS = ("strict", "tol1", "closed_R", "closed_R1", "closed_P", "trans_ratio")
@@ -127,9 +128,9 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
     of that column (speakers, say, or who labelled them, since one source's labels can favour
     one method).
     """
-    from .export import format_track
-    from .lipsync import track_file
-    from .timeline import TimelineConfig
+    from live2d_sync.engine.formats import format_track
+    from live2d_sync.engine.lipsync import track_file
+    from live2d_sync.engine.timeline import TimelineConfig
 
     truth_dir = Path(truth_dir)
     rows = eval_rows(truth_dir)
@@ -188,12 +189,12 @@ def closure_sweep(truth_dir: str | Path, gains: list[float], model=None, timelin
     not fall steadily), and is ``None`` when no two do.
 
     Each factor reruns the whole pipeline, decoding and LSTM included, although only the
-    decision depends on it: about a second per factor on the 5-minute pack, which is not
-    worth a second path through the engine.
+    decision depends on it: on a pack of a few minutes that is cheap, and not worth a second
+    path through the engine.
     """
     from dataclasses import replace
 
-    from .timeline import TimelineConfig
+    from live2d_sync.engine.timeline import TimelineConfig
 
     base = timeline or TimelineConfig()
     rows = []

@@ -3,9 +3,9 @@
 Needs torch (the ``train`` extra); nothing at inference imports this module.
 
 A training example is one to three corpus utterances joined by pauses, sped up or slowed
-down, run through a random microphone-and-room chain (:mod:`augment`), then featurised by the
-same :class:`~live2d_sync.features.FeatureStream` inference uses. Labels are the joint classes
-of :mod:`visemes` at each hop's centre. The output at step ``t`` is trained to describe hop
+down, run through a random microphone-and-room chain (:mod:`.augment`), then featurised by the
+same :class:`~live2d_sync.engine.features.FeatureStream` inference uses. Labels are the joint
+classes of :mod:`live2d_sync.engine.visemes` at each hop's centre. The output at step ``t`` is trained to describe hop
 ``t - delay_hops``: the model gets that many hops of lookahead on top of the features' own.
 """
 from __future__ import annotations
@@ -24,9 +24,9 @@ import torch
 from . import augment as aug
 from .align import CLOSED_PHONES, STOP_PHONES, snap_closures
 from .corpus import load_utterance, read_manifest
-from .features import FeatureConfig, compute_features, hop_centres_ms
-from .model import META_PREFIX
-from .visemes import JOINT, JOINT_NAMES, KNOWN_PHONES, N_JOINT, SILENCE, joint_segments, sample_segments, split_phone
+from live2d_sync.engine.features import FeatureConfig, compute_features, hop_centres_ms
+from live2d_sync.engine.model import META_PREFIX
+from live2d_sync.engine.visemes import JOINT, JOINT_NAMES, KNOWN_PHONES, N_JOINT, SILENCE, joint_segments, sample_segments, split_phone
 
 CLOSED_CLASS = JOINT.index(("M", "A"))
 # Targets of the auxiliary phone head: silence, then every phone the viseme tables know.
@@ -74,10 +74,9 @@ class TrainConfig:
     distill_weight: float = 0.0
     # Weight of a loss on the closed mouth's probability at the hops most often taken for a
     # closure on real voices: the stops and nasals made behind the lips (T D N K G, TH DH) and
-    # the lip-teeth F V, together 59 % of v4's false closures on real_dev (202 of 341 frames).
-    # Cross-entropy only asks for the right label to win there; this asks for the closure itself
-    # to stay unlikely (0 = off). Measured on v4's members, it made closures less likely
-    # everywhere and lowered precision at the same recall (README), so it is off.
+    # the lip-teeth F V. Cross-entropy only asks for the right label to win there; this asks for
+    # the closure itself to stay unlikely (0 = off, the default: see docs/experiments.md,
+    # false-closure loss).
     false_closure_weight: float = 0.0
     # Move each M, B and P's edges to where the sound shows the lips close and open, within this
     # many ms (align.snap_closures; 0 = the synthesizer's own boundaries). The voices' databases
@@ -265,7 +264,7 @@ def evaluate_hops(model, data, delay: int) -> dict:
     """Per-hop accuracy of a torch model on clean (features, labels) pairs."""
     import torch
 
-    from .visemes import joint_to_set_matrix
+    from live2d_sync.engine.visemes import joint_to_set_matrix
 
     canon = joint_to_set_matrix("canonical").argmax(1)
     rhub = joint_to_set_matrix("rhubarb").argmax(1)
@@ -319,7 +318,8 @@ def _set_meta(m, meta: dict[str, str]) -> None:
 
 
 def _model_meta(name: str, cfg: TrainConfig, training: dict, closed_gain: float, **extra: str) -> dict[str, str]:
-    """The metadata inference reads (model.py), for one model or an ensemble (``extra``)."""
+    """The metadata inference reads (:mod:`live2d_sync.engine.model`), for one model or an
+    ensemble (``extra``)."""
     return {"name": name, "features": cfg.features.to_json(), "classes": json.dumps(list(JOINT_NAMES)),
             "delay_hops": str(cfg.delay_hops), "hidden_size": str(cfg.hidden_size),
             "num_layers": str(cfg.num_layers), "training": json.dumps(training),
@@ -391,9 +391,9 @@ def ensemble_onnx(paths: list[str | Path], out: str | Path, name: str | None = N
     """One ONNX model that runs several models on the same features and averages them.
 
     Models trained apart make different mistakes on voices unlike their training voices, so
-    their mean is right more often than either (measured in the README). The members must
-    share features and delay; the state is their states side by side, so the engine runs an
-    ensemble exactly as it runs one model.
+    their mean is right more often than either (see docs/experiments.md, ensembles). The
+    members must share features and delay; the state is their states side by side, so the
+    engine runs an ensemble exactly as it runs one model.
     """
     if len(paths) < 2:
         raise ValueError("an ensemble needs at least two models")
@@ -601,7 +601,7 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
 
 def _teacher(path, cfg: TrainConfig):
     """The teacher as an inference model, checked to compute what the student computes."""
-    from .model import VisemeModel, shipped_model_path
+    from live2d_sync.engine.model import VisemeModel, shipped_model_path
 
     path = shipped_model_path() if str(path) == "shipped" else path
     t = VisemeModel(path, threads=cfg.threads)
@@ -663,7 +663,7 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
 
     t0 = time.time()
     if init and str(init) == "shipped":
-        from .model import shipped_model_path
+        from live2d_sync.engine.model import shipped_model_path
         init = shipped_model_path()
     init_proto = _load_onnx(init) if init and str(init).endswith(".onnx") else None
     init_ck = _load_checkpoint(init) if init and init_proto is None else None

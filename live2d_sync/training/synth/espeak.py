@@ -33,22 +33,9 @@ starts were found by looking at the waveform, and are corrected:
    there espeak's event, the end of the transition, is kept: L/R/W/Y include the glide into
    the vowel.
 
-What was checked, over the 843 CMU ARCTIC prompts (``shared/data/text/arctic_prompts.txt``) in
-the eight accents plus en-us+f3 and en-gb+m3, and en-us at 120 and 300 wpm:
-
-* every phoneme maps, every track is contiguous from 0 to the end of the file;
-* samples from espeak's silence generator outside "sil": with the raw events 47-53 % lay in
-  vowels and 17-19 % in stops; after (1) 0.0 % lie in vowels, 74-84 % in stops and the rest
-  at the start of fricatives and nasals (word-initial gaps);
-* every M/B/P between two vowels (about 500 per voice) is quieter (RMS) than both vowels:
-  89-96 % with the raw events, 100 % after the corrections;
-* (2) moves M->vowel onsets back by a median 16 ms and N->vowel by 21 ms at 175 wpm (34/48 ms
-  at 100 wpm, 13/18 ms at 300); in energy plots ("no man knew any", "a mommy singing", at 100
-  and 175 wpm) the new boundaries sit on the energy step of the release. For L/W the same
-  detector moved onsets 36-55 ms, into the consonant's own rise, which is why it is not used
-  there.
-
-The tests in ``tests/test_tts_espeak.py`` check the closed-lips energy, the closure and the
+Both corrections were checked over the CMU ARCTIC prompts
+(``shared/data/text/arctic_prompts.txt``) in every accent (see docs/experiments.md, espeak-ng
+phone timings); ``tests/test_synth_espeak.py`` checks the closed-lips energy, the closure and the
 nasal-release properties on every run.
 
 Stress
@@ -68,8 +55,8 @@ accents' tables where espeak realises a phoneme differently (espeak's own IPA na
 table): en-us is rhotic, so its r-coloured vowels (``A@`` "car", ``O@`` "for", ``e@``
 "chair", ``3`` "butter"...) carry an R that the British tables lack, and the northern and
 West Midlands tables pronounce STRUT as [ʊ]. One espeak phoneme that stands for two CMU phones
-(``A@`` -> AA R in en-us, ``aI@`` -> AY AX) is split 60/40, the split visemes.py uses for
-diphthongs. Adjacent equal phones (a split's R and a following linking r) are merged. An
+(``A@`` -> AA R in en-us, ``aI@`` -> AY AX) is split 60/40, the split
+:mod:`live2d_sync.engine.visemes` uses for diphthongs. Adjacent equal phones (a split's R and a following linking r) are merged. An
 espeak phoneme not in the table raises ``RuntimeError`` naming it: every phoneme that the 843
 ARCTIC prompts produce in the eight English accents is covered.
 
@@ -595,7 +582,7 @@ def _map(name: str, table: str, voice: str) -> tuple[str, ...]:
     if name in _BASE:
         return _BASE[name]
     raise RuntimeError(f"espeak phoneme {name!r} (voice {voice!r}, table {table!r}) has no "
-                       "ARPAbet mapping in live2d_sync.tts_espeak._BASE")
+                       "ARPAbet mapping in live2d_sync.training.synth.espeak._BASE")
 
 
 def _vowel_onset(pe_cum: np.ndarray, lo: int, hi: int, half: int) -> int | None:

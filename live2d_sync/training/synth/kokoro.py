@@ -13,22 +13,18 @@ The duration predictor gives each input symbol a whole number of frames; the dec
 text encoding repeated exactly that often, and each frame is 600 samples of audio (24 kHz).
 The packaged graph only returns audio, so the duration tensor (the ``Clip`` after
 ``Round(durations / speed)``) is added to its outputs when it is loaded. Two corrections turn
-the decoder's alignment into what is heard, both measured:
+the decoder's alignment into what is heard, both measured (see docs/experiments.md, neural
+voice timings):
 
-* the audio leads the alignment by about 50 ms (``AUDIO_LEAD_MS``). Three measures agree: on
-  12 prompts of one voice the speech starts 10-70 ms (about 50 on average) before the first
-  phone's frames; on 20 prompts of three voices the v4 model's frames agree best with the
-  labels moved 50 ms earlier (54 % against 40 % unmoved, in the middle of utterances); and
-  for all five voices the lip closures of "Mama papa baby..." are 9.6-13.3 dB under their vowels
-  with 50 ms, 3.5-8.5 dB with 25 or 75 ms, and louder than their vowels with none;
-* the phone before a pause keeps frames the decoder already made silent (on 12 prompts of
-  one voice the last phone ran 0.4-0.6 s past the end of the speech): the silent tail goes
+* the audio leads the alignment by about 50 ms (``AUDIO_LEAD_MS``), so labels move earlier;
+* the phone before a pause keeps frames the decoder already made silent: the silent tail goes
   to the pause.
 
 The symbols are espeak-ng's IPA with Kokoro's single letters for diphthongs and affricates
 (``eɪ`` -> ``A``, ``tʃ`` -> ``ʧ``, ...), the spelling Kokoro was trained on. Stress marks, word
 spaces and length marks are symbols of their own here too; they are folded onto phones by
-:func:`live2d_sync.tts_piper.tokens_to_phones`, so both neural engines share one set of rules.
+:func:`live2d_sync.training.synth.piper.tokens_to_phones`, so both neural engines share one
+set of rules.
 
 Kokoro has a speed control (``rate_pct``) and no pitch control. Nothing is downloaded: the
 model and voices are read from the installed packages (the ``train`` extra).
@@ -45,9 +41,9 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from . import tts_piper
-from .tts import Phones, SynthesisError
-from .visemes import split_phone
+from . import piper as tts_piper
+from .base import Phones, SynthesisError
+from live2d_sync.engine.visemes import split_phone
 
 SAMPLE_RATE = 24000
 SAMPLES_PER_FRAME = 600           # one duration unit of the decoder: 25 ms at 24 kHz
@@ -58,9 +54,8 @@ VOICES = ("jf_alpha", "jf_gongitsune", "jf_nezumi", "jf_tebukuro", "jm_kumo")
 
 # See the module docstring: measured, not a property of the network's definition.
 AUDIO_LEAD_MS = 50
-# A pre-pause phone's tail is "silent" below this level under the utterance's loudest 10 ms.
-# In the level traces looked at, Kokoro's pauses sat near -70 dB and its vowels and
-# approximants within 25 dB of the peak; only closures reached -40.
+# A pre-pause phone's tail is "silent" below this level under the utterance's loudest 10 ms:
+# above Kokoro's pauses and below its vowels and approximants (only closures reach it).
 PAUSE_SILENCE_DB = -40.0
 # A silent tail shorter than this stays with its phone: releases and decays are part of it.
 MIN_TRIM_MS = 30
@@ -161,7 +156,7 @@ def frames_to_tokens(units: list[tuple[str, str]], frames: np.ndarray, n_samples
     """Per-symbol frame counts (boundary symbols at both ends) -> ``[(IPA symbol, samples)]``.
 
     A two-letter unit keeps its samples on its first letter and gives the second none, so
-    :func:`tts_piper.tokens_to_phones` reads it as the one phone it is.
+    :func:`.piper.tokens_to_phones` reads it as the one phone it is.
     """
     if len(frames) != len(units) + 2:
         raise KokoroError(f"Kokoro gave {len(frames)} durations for {len(units) + 2} symbols")

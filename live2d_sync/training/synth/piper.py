@@ -15,9 +15,8 @@ exactly those frames into audio. ``piper-tts`` (1.8) exposes that per-token samp
 phone boundaries are the ones the audio was made from, not a forced alignment after the fact.
 
 The tokens are espeak-ng's IPA, one code point each, with a padding token after every one.
-Three conventions turn them into phones (checked against the v3 model on 40 prompts: with
-these the model's frames agree best with the labels at zero offset; giving each pad to the
-token before it instead puts the labels 10-20 ms late):
+Three conventions turn them into phones (those under which a trained model's frames agree best
+with the labels; see docs/experiments.md, neural voice timings):
 
 * a pad's samples belong to the token *after* it: the pad is the transition into it;
 * stress marks (``ˈ ˌ``) and word spaces belong to the phone after them, length and other
@@ -52,7 +51,7 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from .tts import Phones, SynthesisError
+from .base import Phones, SynthesisError
 
 # Python packages that bundle one Piper voice each, by voice name. ``joe``: en_US-joe-medium,
 # a US English male voice, CC0 (its MODEL_CARD); the package itself is MIT.
