@@ -78,8 +78,11 @@ async def publisher_reader(p: Pair) -> None:
             p.errors.append(json.loads(msg.data)["code"])
 
 
-async def run_load(url: str, n: int, audio: np.ndarray, rate: int, chunk_ms: float, rss_probe) -> dict:
+async def run_load(url: str, n: int, audio: np.ndarray, rate: int, chunk_ms: float, rss_probe,
+                   watch_url: str | None = None) -> dict:
+    """Publishers on ``url``; their watchers on ``watch_url`` (another replica) or on ``url``."""
     import aiohttp
+    watch_url = watch_url or url
     step = int(rate * chunk_ms / 1000)
     chunks = [audio[i:i + step].astype("<i2").tobytes() for i in range(0, len(audio), step)]
     ends = np.cumsum([len(c) // 2 for c in chunks])
@@ -91,7 +94,7 @@ async def run_load(url: str, n: int, audio: np.ndarray, rate: int, chunk_ms: flo
 
         async def open_pair(p: Pair) -> None:
             async with sem:
-                p.watch = await session.ws_connect(f"{url}/v1/watch?room={p.room}", max_msg_size=0)
+                p.watch = await session.ws_connect(f"{watch_url}/v1/watch?room={p.room}", max_msg_size=0)
                 await p.watch.receive_str()  # watching
                 p.pub = await session.ws_connect(f"{url}/v1/stream?room={p.room}", max_msg_size=0)
                 await p.pub.send_str(hello)
@@ -179,6 +182,9 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-ms", type=float, default=20.0)
     ap.add_argument("--all", action="store_true", help="go on after a failing N")
     ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")
+    ap.add_argument("--redis", default=None, metavar="URL",
+                    help="two replicas sharing rooms through this Redis: publishers on one, watchers on the "
+                         "other (latency is then across replicas; RSS and CPU are both replicas')")
     args = ap.parse_args(argv)
 
     from server.testing import ServerProcess
@@ -188,6 +194,8 @@ def main(argv=None) -> int:
     print(f"engine backend: {args.engine or 'default'}; server RSS and CPU include the engine process")
     print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
           f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
+    if args.redis:
+        print(f"two replicas sharing rooms through {args.redis}: publishers on one, watchers on the other")
     print()
     print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU | client CPU "
           "| streams/round | audio/push ms | pass |")
@@ -196,12 +204,23 @@ def main(argv=None) -> int:
     best = None
     for n in ns:
         extra = ["--engine", args.engine] if args.engine else []
-        with ServerProcess("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100),
-                           *extra) as srv:
-            cpu0, w0 = srv.cpu_s() + srv.children_cpu_s(), time.perf_counter()
-            r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
-            r["server_cpu"] = (srv.cpu_s() + srv.children_cpu_s() - cpu0) / (time.perf_counter() - w0)
-            r["rss_mb"] = max(r["rss_mb"], 0) + (srv.children_rss_bytes() or 0) / 2 ** 20
+        common = ("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100), *extra)
+        if args.redis:
+            with ServerProcess(*common, "--redis", args.redis) as srv, \
+                    ServerProcess(*common, "--redis", args.redis) as other:
+                both = (srv, other)
+                cpu0 = sum(s.cpu_s() + s.children_cpu_s() for s in both)
+                w0 = time.perf_counter()
+                r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms,
+                                         lambda: sum(s.rss_bytes() or 0 for s in both), watch_url=other.ws_url))
+                r["server_cpu"] = (sum(s.cpu_s() + s.children_cpu_s() for s in both) - cpu0) / (time.perf_counter() - w0)
+                r["rss_mb"] = max(r["rss_mb"], 0) + sum(s.children_rss_bytes() or 0 for s in both) / 2 ** 20
+        else:
+            with ServerProcess(*common) as srv:
+                cpu0, w0 = srv.cpu_s() + srv.children_cpu_s(), time.perf_counter()
+                r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
+                r["server_cpu"] = (srv.cpu_s() + srv.children_cpu_s() - cpu0) / (time.perf_counter() - w0)
+                r["rss_mb"] = max(r["rss_mb"], 0) + (srv.children_rss_bytes() or 0) / 2 ** 20
         ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0
         rows.append(r)
         print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "
