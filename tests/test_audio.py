@@ -94,3 +94,111 @@ def test_16_bit_pcm_decodes_to_libsndfiles_own_floats(tmp_path, fmt, channels):
     got = np.concatenate(list(blocks))
     want = to_mono(sf.read(p, dtype="float32", always_2d=True)[0])
     assert rate == 16000 and got.dtype == np.float32 and np.array_equal(got, want)
+
+
+def _with_data_size(data: bytes, size: int) -> bytes:
+    """A WAV's bytes with its data chunk's declared size set to ``size``."""
+    import struct
+
+    i = data.index(b"data")
+    return data[:i + 4] + struct.pack("<I", size) + data[i + 8:]
+
+
+def test_a_truncated_wav_warns_and_gives_what_is_there(tmp_path):
+    """A WAV cut short mid-file, or one whose header claims more than the file holds, warns
+    naming the file and what is missing, and decodes to the samples the file holds."""
+    import warnings
+
+    from live2d_sync.engine.audio import AudioWarning
+
+    x = tone(16000, 2.0)
+    sf.write(tmp_path / "whole.wav", x, 16000, subtype="PCM_16")
+    data = (tmp_path / "whole.wav").read_bytes()
+    cut = tmp_path / "speech.wav"
+    cut.write_bytes(data[:len(data) * 6 // 10])
+    with pytest.warns(AudioWarning) as w:
+        a = load_audio(cut)
+    assert [str(m.message) for m in w] == [
+        f"{cut}: truncated: header says 2.00 s, file holds 1.20 s; using what is there"]
+    held = sf.read(cut, dtype="float32")[0]
+    sf.write(tmp_path / "part.wav", held, 16000, subtype="PCM_16")
+    assert np.array_equal(a, load_audio(tmp_path / "part.wav"))
+
+    claims = tmp_path / "claims.wav"
+    claims.write_bytes(_with_data_size(data, 10 * 32000 * 2))
+    with pytest.warns(AudioWarning, match=r"claims\.wav: truncated: header says 20\.00 s, file holds 2\.00 s"):
+        assert np.array_equal(load_audio(claims), load_audio(tmp_path / "whole.wav"))
+
+    # A whole file, one whose writer left the size open (a pipe: 0 or 0xFFFFFFFF), and one with
+    # a chunk after the audio (more bytes than the data chunk) are not truncated.
+    (tmp_path / "piped.wav").write_bytes(_with_data_size(data, 0xFFFFFFFF))
+    (tmp_path / "tagged.wav").write_bytes(data + b"LIST\x04\x00\x00\x00INFO")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("whole.wav", "piped.wav", "tagged.wav"):
+            assert len(load_audio(tmp_path / name)) == 32000
+
+
+def test_a_wav_with_no_samples_is_an_error_naming_the_file(tmp_path):
+    """A header with no samples after it is "contains no audio samples", with the truncation
+    when the header says there should be some."""
+    sf.write(tmp_path / "whole.wav", tone(16000, 1.0), 16000, subtype="PCM_16")
+    data = (tmp_path / "whole.wav").read_bytes()
+    header = data[:data.index(b"data") + 8]
+    (tmp_path / "cut.wav").write_bytes(header)
+    with pytest.raises(AudioError, match=r"cut\.wav: contains no audio samples \(truncated: header says "
+                                         r"1\.00 s, file holds 0\.00 s\)"):
+        load_audio(tmp_path / "cut.wav")
+    (tmp_path / "none.wav").write_bytes(_with_data_size(header, 0))
+    with pytest.raises(AudioError, match=r"none\.wav: contains no audio samples$"):
+        load_audio(tmp_path / "none.wav")
+
+
+def test_nan_samples_in_a_file_are_an_error_naming_it(tmp_path):
+    """A float file holding NaN or infinity is refused with the file's name, read from disk or
+    uploaded."""
+    x = tone(16000, 1.0)
+    x[5000] = np.nan
+    sf.write(tmp_path / "nan.wav", x, 16000, subtype="FLOAT")
+    with pytest.raises(AudioError, match=r"nan\.wav: contains NaN or infinite samples"):
+        load_audio(tmp_path / "nan.wav")
+    with pytest.raises(AudioError, match=r"take\.wav: contains NaN or infinite samples"):
+        decode_audio_bytes((tmp_path / "nan.wav").read_bytes(), name="take.wav")
+
+
+def test_resamplers_still_held_at_exit_are_released_not_leaked(tmp_path):
+    """soxr's resamplers are nanobind objects: one still held at exit (by a daemon thread, a
+    module-level cache or a cycle) was reported as leaked, with its type and methods
+    ("process_float32", "clear"). Every one is released at exit, so the run ends cleanly."""
+    import subprocess
+    import sys
+
+    sf.write(tmp_path / "a48.wav", tone(48000, 0.5), 48000)
+    script = f"""
+import functools, threading, time
+import numpy as np
+from live2d_sync import track_file
+from live2d_sync.engine.audio import Resampler
+from live2d_sync.engine.lipsync import LipSync
+
+track_file({str(tmp_path / "a48.wav")!r}, check_silent=False)
+
+def stream():
+    ls = LipSync(48000)
+    ls.push(np.zeros(4800, np.float32))
+    time.sleep(60)
+
+threading.Thread(target=stream, daemon=True).start()
+
+@functools.lru_cache
+def cached(rate):
+    return Resampler(rate)
+
+cached(44100).push(np.zeros(441, np.float32))
+class Holder: pass
+held = Holder(); held.me = held; held.r = Resampler(22050)
+time.sleep(0.5)
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "leaked" not in r.stderr and "nanobind" not in r.stderr, r.stderr

@@ -42,6 +42,64 @@ def test_export_silent_file_is_an_error(tmp_path):
     assert r.returncode == 2 and "silent" in r.stderr
 
 
+def test_export_truncated_file_warns_on_stderr_and_writes_what_is_there(tmp_path, speech_wav):
+    """A WAV cut mid-file: exit 0, a one-line warning naming it and what is missing, and the
+    track of the part it holds."""
+    import soundfile as sf
+
+    data = speech_wav.read_bytes()
+    cut = tmp_path / "speech.wav"
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    r = run("export", cut, "-o", tmp_path / "speech.json")
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.splitlines() == [
+        f"live2d-sync: warning: {cut}: truncated: header says 1.90 s, file holds 1.27 s; using what is there"]
+    sf.write(tmp_path / "part.wav", sf.read(cut, dtype="int16")[0], 16000, subtype="PCM_16")
+    assert run("export", tmp_path / "part.wav", "-o", tmp_path / "part.json").returncode == 0
+    cues = [json.loads((tmp_path / n).read_text())["mouthCues"] for n in ("speech.json", "part.json")]
+    assert cues[0] == cues[1] and len(cues[0]) > 1
+
+
+def test_export_errors_for_too_little_audio_or_nan_name_the_file(tmp_path, speech_wav):
+    """Less audio than a frame (a WAV cut after 100 bytes, a single sample) is "too short",
+    NaN samples are named, each a one-line error with the file's name, exit 2, nothing written."""
+    import numpy as np
+    import soundfile as sf
+
+    (tmp_path / "cut.wav").write_bytes(speech_wav.read_bytes()[:100])
+    sf.write(tmp_path / "one.wav", np.zeros(1, np.float32), 16000)
+    x = np.full(16000, 0.1, np.float32)
+    x[3] = np.nan
+    sf.write(tmp_path / "nan.wav", x, 16000, subtype="FLOAT")
+    for name, msg in [("cut.wav", "too short: 1.75 ms of audio; one frame at 24 fps needs more than 20.8 ms"),
+                      ("one.wav", "too short: 0.0625 ms of audio"),
+                      ("nan.wav", "contains NaN or infinite samples")]:
+        r = run("export", tmp_path / name, "-o", tmp_path / "o.json")
+        assert r.returncode == 2, r.stderr
+        assert f"live2d-sync: error: {tmp_path / name}: {msg}" in r.stderr
+        assert "silent" not in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "o.json").exists()
+
+
+def test_export_folder_without_audio_is_an_error_and_warnings_reach_the_summary(tmp_path, speech_wav):
+    """A folder with no audio files: exit 2, naming the folder. A folder with a truncated WAV:
+    exported (exit 0), the summary has a warning line naming it."""
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "readme.txt").write_text("no audio")
+    r = run("export", tmp_path / "empty", "-o", tmp_path / "out")
+    assert r.returncode == 2
+    assert f"live2d-sync: error: {tmp_path / 'empty'}: no audio files in this folder" in r.stderr
+    (tmp_path / "voices").mkdir()
+    data = speech_wav.read_bytes()
+    (tmp_path / "voices" / "cut.wav").write_bytes(data[:len(data) * 2 // 3])
+    r = run("export", tmp_path / "voices", "-o", tmp_path / "out", "-q", "--jobs", "1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("1 audio files: 1 exported")
+    assert (f"  warning: {tmp_path / 'voices' / 'cut.wav'}: truncated: header says 1.90 s, file holds 1.27 s; "
+            "using what is there") in r.stdout
+    assert (tmp_path / "out" / "cut.json").exists()
+
+
 def test_eval_prints_table(real_dir, tmp_path):
     """`eval DIR` prints both sets' tables and writes results and confusion PNGs."""
     r = run("eval", real_dir, "--out", tmp_path, "-q", "--group-by", "speaker")

@@ -148,3 +148,40 @@ def test_xml_escaping_is_saxutils():
 
     for s in ("a&b<c>d", "&amp;<<>>", "plain", "\"quotes' & <tags>", ""):
         assert _escape(s) == escape(s)
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_folder_export_reports_a_truncated_file_and_exports_what_is_there(tmp_path, speech_wav, jobs):
+    """A truncated WAV in a folder is exported (the track of what it holds) and its warning is
+    in the summary, naming it; a file too short for one frame is a failure naming it."""
+    src = tmp_path / "voices"
+    src.mkdir()
+    data = speech_wav.read_bytes()
+    (src / "cut.wav").write_bytes(data[:len(data) * 2 // 3])
+    (src / "stub.wav").write_bytes(data[:100])
+    sf.write(src / "part.wav", sf.read(src / "cut.wav", dtype="int16")[0], 16000, subtype="PCM_16")
+    s = export_tree(src, tmp_path / "out", "json", jobs=jobs, progress=False)
+    assert s.files == 3 and s.done == 2 and [p for p, _ in s.failed] == [str(src / "stub.wav")]
+    assert "stub.wav: too short" in s.failed[0][1]
+    assert s.warned == [(str(src / "cut.wav"),
+                         f"{src / 'cut.wav'}: truncated: header says 1.90 s, file holds 1.27 s; using what is there")]
+    text = s.text()
+    assert f"  warning: {src / 'cut.wav'}: truncated: header says 1.90 s, file holds 1.27 s" in text
+    assert f"  failed: {src / 'stub.wav'}: too short" in text
+    cut, part = (json.loads((tmp_path / "out" / n).read_text())["mouthCues"] for n in ("cut.json", "part.json"))
+    assert cut == part
+
+
+def test_folder_export_of_a_folder_with_no_audio_is_an_error(tmp_path):
+    """Not "0 audio files: 0 exported": an error naming the folder."""
+    import re
+
+    from live2d_sync.engine.audio import AudioError
+
+    (tmp_path / "in" / "sub").mkdir(parents=True)
+    (tmp_path / "in" / "notes.txt").write_text("no audio here")
+    (tmp_path / "in" / ".hidden.wav").write_bytes(b"")
+    with pytest.raises(AudioError, match=re.escape(f"{tmp_path / 'in'}: no audio files in this folder or under it "
+                                                   "(looked for .wav, .flac")):
+        export_tree(tmp_path / "in", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()

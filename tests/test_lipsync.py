@@ -333,3 +333,70 @@ def test_push_takes_audio_as_callers_hold_it_and_refuses_what_would_run_wrong(sp
         with pytest.raises(AudioError, match=message):
             ls.push(bad)
     assert len(ls.push(speech_16k[:1600])) > 0                      # the stream goes on after a refusal
+
+
+def test_a_truncated_file_warns_and_tracks_what_is_there(tmp_path, speech_wav):
+    """A WAV cut mid-file warns, naming it and what is missing, and its track is the track of
+    the part it holds, from the file and from a stream of the same samples."""
+    import soundfile as sf
+
+    from live2d_sync.engine.audio import AudioWarning
+
+    for rate in (16000, 48000):
+        x, sr = sf.read(speech_wav, dtype="float32")
+        if rate != sr:
+            x = soxr.resample(x, sr, rate).astype(np.float32)
+        sf.write(tmp_path / "whole.wav", x, rate, subtype="PCM_16")
+        data = (tmp_path / "whole.wav").read_bytes()
+        cut = tmp_path / "speech.wav"
+        cut.write_bytes(data[:len(data) * 2 // 3 + 1])           # mid-sample, too
+        with pytest.warns(AudioWarning, match=rf"speech\.wav: truncated: header says {len(x) / rate:.2f} s, "
+                                              r"file holds 1\.\d\d s; using what is there"):
+            got = track_file(cut)
+        held = sf.read(cut, dtype="int16")[0]
+        sf.write(tmp_path / "part.wav", held, rate, subtype="PCM_16")
+        want = track_file(tmp_path / "part.wav")
+        assert len(got.viseme) == n_output_frames(len(held) * 1000 / rate, 24) > 0
+        assert np.array_equal(got.viseme, want.viseme) and np.array_equal(got.probabilities, want.probabilities)
+        assert got.cues() == want.cues()
+        ls = LipSync(rate)
+        frames = ls.push(held) + ls.flush()
+        assert [f.viseme for f in frames] == [got.names[v] for v in got.viseme]
+
+
+def test_audio_shorter_than_a_frame_is_an_error_naming_the_file(tmp_path, speech_wav):
+    """A WAV cut after 100 bytes, or of a single sample (silent or not), is "too short", not a
+    track of no frames with a cue from 0 to 0, nor "silent"; a header alone is "no audio"."""
+    import soundfile as sf
+
+    from live2d_sync.engine.audio import AudioError
+
+    (tmp_path / "cut.wav").write_bytes(speech_wav.read_bytes()[:100])
+    with pytest.warns(UserWarning, match="truncated"):
+        with pytest.raises(AudioError, match=r"cut\.wav: too short: 1\.75 ms of audio; one frame at 24 fps "
+                                             r"needs more than 20\.8 ms"):
+            track_file(tmp_path / "cut.wav")
+    for value in (0.0, 0.5):
+        sf.write(tmp_path / "one.wav", np.full(1, value, np.float32), 16000)
+        with pytest.raises(AudioError, match=r"one\.wav: too short: 0\.0625 ms"):
+            track_file(tmp_path / "one.wav")
+    with pytest.raises(AudioError, match=r"one\.wav: too short: .* at 60 fps needs more than 8\.3 ms"):
+        track_file(tmp_path / "one.wav", fps=60)
+    sf.write(tmp_path / "empty.wav", np.zeros(0, np.float32), 16000)
+    with pytest.raises(AudioError, match=r"empty\.wav: contains no audio samples"):
+        track_file(tmp_path / "empty.wav")
+    # Just over half a frame is a frame: its centre lies inside the audio.
+    sf.write(tmp_path / "short.wav", np.full(340, 0.1, np.float32), 16000)
+    assert len(track_file(tmp_path / "short.wav").viseme) == 1
+
+
+def test_nan_in_a_file_is_an_error_naming_the_file(tmp_path, speech_16k):
+    import soundfile as sf
+
+    from live2d_sync.engine.audio import AudioError
+
+    x = speech_16k.copy()
+    x[len(x) // 2] = np.inf
+    sf.write(tmp_path / "take.wav", x, 16000, subtype="FLOAT")
+    with pytest.raises(AudioError, match=r"take\.wav: contains NaN or infinite samples"):
+        track_file(tmp_path / "take.wav")

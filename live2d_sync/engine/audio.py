@@ -78,7 +78,7 @@ class Resampler:
 
     def reset(self) -> None:
         if self._released:
-            raise RuntimeError("resampler was released at interpreter exit")
+            raise RuntimeError("resampler was released (release(), or the interpreter's exit)")
         self._stream = (None if self.in_rate == self.out_rate else
                         soxr.ResampleStream(self.in_rate, self.out_rate, 1, dtype="float32",
                                             quality=RESAMPLE_QUALITY))
@@ -93,7 +93,7 @@ class Resampler:
         samples = np.ascontiguousarray(samples, dtype=np.float32)
         if self._stream is None:
             if self._released:
-                raise RuntimeError("resampler was released at interpreter exit")
+                raise RuntimeError("resampler was released (release(), or the interpreter's exit)")
             return samples
         return self._stream.resample_chunk(samples, last=last)
 
@@ -224,10 +224,10 @@ def _two_durations(a: float, b: float) -> tuple[str, str]:
     return f"{a:.{d}f}", f"{b:.{d}f}"
 
 
-def truncation_warning(path: Path, frames: int, rate: int) -> str | None:
-    """What to tell the user of a WAV whose header declares more audio than the file holds
-    (a copy cut short, or a header that claims too much), or None. ``frames``: what the
-    decoder reads from it (libsndfile stops at the file's end)."""
+def wav_truncation(path: Path, frames: int, rate: int) -> str | None:
+    """The note "truncated: header says .. s, file holds .. s" for a WAV whose header declares
+    more audio than the file holds (a copy cut short, or a header that claims too much), else None.
+    ``frames``: what the decoder reads from it (libsndfile stops at the file's end)."""
     try:
         found = _wav_data_chunk(path)
     except (OSError, struct.error):
@@ -244,7 +244,7 @@ def truncation_warning(path: Path, frames: int, rate: int) -> str | None:
     else:
         return None
     says, holds = _two_durations(header_s, frames / rate)
-    return f"{path}: truncated: header says {says} s, file holds {holds} s; using what is there"
+    return f"truncated: header says {says} s, file holds {holds} s"
 
 
 def _finite(block: np.ndarray, path: Path) -> np.ndarray:
@@ -271,9 +271,11 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
     rate = _file_rate(path, info.samplerate)
     # Only WAV headers are read here: libsndfile reads a cut-short file up to its end and says
     # nothing.
-    note = truncation_warning(path, info.frames, rate)
-    if note:
-        warnings.warn(AudioWarning(note), stacklevel=2)
+    cut = wav_truncation(path, info.frames, rate)
+    if cut and not info.frames:  # nothing left to use: the truncation is the error
+        raise AudioError(f"{path}: contains no audio samples ({cut})")
+    if cut:
+        warnings.warn(AudioWarning(f"{path}: {cut}; using what is there"), stacklevel=2)
 
     def gen() -> Iterator[np.ndarray]:
         try:

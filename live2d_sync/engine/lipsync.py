@@ -615,7 +615,7 @@ def track_file(path: str | Path, fps: int = 24, mouth_set: str = "canonical", mo
             raise AudioError(f"{path}: contains no audio samples")
         # Before the silence check: one sample is too short to say anything of, silent or not.
         if n_output_frames(ls.duration_ms, fps) == 0:
-            raise AudioError(f"{path}: too short: {ls.duration_ms:.1f} ms of audio; one frame at "
+            raise AudioError(f"{path}: too short: {ls.duration_ms:.3g} ms of audio; one frame at "
                              f"{fps} fps needs more than {500 / fps:.1f} ms")
         if check_silent and peak[0] < SILENT_PEAK:
             raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak[0], 1e-12)):.0f} dBFS); "
