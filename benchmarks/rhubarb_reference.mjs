@@ -4,9 +4,9 @@
 // given each clip's transcript, and writes Rhubarb's JSON per clip, which
 // ../shared/tools/score.py scores:
 //
-//   npm install --prefix /tmp/rhubarb rhubarb-lip-sync-wasm@0.1.8
-//   node benchmarks/rhubarb_reference.mjs /tmp/rhubarb ../shared/data/real_dev /tmp/rhubarb/tracks
-//   python ../shared/tools/score.py ../shared/data/real_dev /tmp/rhubarb/tracks --group-by label_source
+//   npm install --prefix build/rhubarb rhubarb-lip-sync-wasm@0.1.8
+//   node benchmarks/rhubarb_reference.mjs build/rhubarb ../shared/data/real_dev build/rhubarb/tracks
+//   python ../shared/tools/score.py ../shared/data/real_dev build/rhubarb/tracks --group-by label_source
 //
 // The clips must be 16 kHz mono 16-bit PCM WAV (the layout's own format).
 import fs from "fs";

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 
@@ -74,6 +75,27 @@ def _export_rig(args, fmt: str):
     return rig_for(fmt, rig, config), config
 
 
+@contextlib.contextmanager
+def _audio_warnings():
+    """Audio warnings (a truncated file) on stderr as one line each, as errors are; any other
+    warning as Python shows it."""
+    import warnings
+
+    from live2d_sync.engine.audio import AudioWarning
+
+    caught: list = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", AudioWarning)
+            yield
+    finally:
+        for w in caught:
+            if issubclass(w.category, AudioWarning):
+                print(f"live2d-sync: warning: {w.message}", file=sys.stderr)
+            else:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
 def cmd_export(args) -> int:
     from pathlib import Path
 
@@ -89,7 +111,14 @@ def cmd_export(args) -> int:
             load_model(args.model)  # once here, so a bad --model is one error, not one per file
         except (ValueError, FileNotFoundError) as e:
             return _fail(str(e))
+    if getattr(args, "text", None) and getattr(args, "no_text", False):
+        return _fail("--text and --no-text contradict each other")
+    if getattr(args, "text", None) and not Path(args.text).is_file():
+        return _fail(f"{args.text}: no such transcript file")
     if src.is_dir():
+        if getattr(args, "text", None):
+            return _fail("--text is for one audio file; a folder export uses the .txt beside each audio file "
+                         "(--no-text ignores them)")
         if not args.output:
             return _fail("exporting a folder needs -o OUT_FOLDER")
         if Path(args.output).exists() and not Path(args.output).is_dir():
@@ -98,10 +127,13 @@ def cmd_export(args) -> int:
             rig, rig_config = _export_rig(args, args.format or "json")
         except ValueError as e:
             return _fail(str(e))
-        summary = export_tree(src, args.output, args.format or "json", args.fps, args.mouth_set, args.jobs, args.model,
-                              progress=not args.quiet, force=args.force, timeline=_timeline(args),
-                              rig=rig, rig_config=rig_config)
-        print(summary.text())
+        try:  # a folder with no audio in it is an error, not "0 audio files: 0 exported"
+            summary = export_tree(src, args.output, args.format or "json", args.fps, args.mouth_set, args.jobs,
+                                  args.model, progress=not args.quiet, force=args.force, timeline=_timeline(args),
+                                  rig=rig, rig_config=rig_config, text=not getattr(args, "no_text", False))
+        except AudioError as e:
+            return _fail(str(e))
+        print(summary.text())  # with a "warning:" line per file exported with one
         return 1 if summary.failed else 0
     fmt = args.format or format_for(args.output)
     try:
@@ -112,7 +144,15 @@ def cmd_export(args) -> int:
     if out.is_dir():
         out = out / (src.stem + EXTENSIONS[fmt])
     try:
-        track = track_file(src, args.fps, args.mouth_set, args.model, _timeline(args))
+        with _audio_warnings():
+            if getattr(args, "text", None):
+                from live2d_sync.engine.transcript import track_file_with_text
+
+                # Offline only: the transcript is aligned over the whole file (docs/transcript.md).
+                track = track_file_with_text(src, Path(args.text).read_text(encoding="utf-8", errors="replace"),
+                                             args.fps, args.mouth_set, args.model, _timeline(args)).track
+            else:
+                track = track_file(src, args.fps, args.mouth_set, args.model, _timeline(args))
     except (AudioError, FileNotFoundError) as e:
         return _fail(str(e))
     write_track(track, out, fmt, rig, rig_config)
@@ -157,7 +197,8 @@ def _eval(args, d) -> int:
     sets = tuple(args.mouth_set) if args.mouth_set else ("rhubarb", "canonical")
     out = Path(args.out) if args.out else None
     res = evaluate_dir(d, sets, args.fps, args.model, pred_dir=(out / "tracks") if out else None,
-                       timeline=_timeline(args), progress=not args.quiet, group_by=args.group_by)
+                       timeline=_timeline(args), progress=not args.quiet, group_by=args.group_by,
+                       text=getattr(args, "text", False))
     print(markdown_table(res, per_clip=not args.no_clips))
     for ms, r in res.items():
         print(f"### confusion, {ms} set (rows truth, columns prediction)\n")
@@ -365,6 +406,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--jobs", type=int, default=None, help="worker processes for a folder (default: all cores)")
     e.add_argument("--model", help="an ONNX model other than the shipped one")
     e.add_argument("--force", action="store_true", help="redo files whose track already exists")
+    e.add_argument("--text", metavar="SPEECH.txt", default=None,
+                   help="the words spoken: aligned to the audio so every shape comes in the script's order and "
+                        "every M, B, P closes the lips (offline; docs/transcript.md). A folder export uses the "
+                        ".txt beside each audio file")
+    e.add_argument("--no-text", action="store_true", help="in a folder export, ignore the .txt beside audio files")
     e.add_argument("-q", "--quiet", action="store_true")
     _add_timeline_options(e)
     e.set_defaults(func=cmd_export)
@@ -382,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--sweep-closed-gain", metavar="F,F,...",
                    help="score at each closure factor instead, and read where the trade-off crosses "
                         "65 %% closed R±1 and 45 %% precision (Rhubarb set unless --mouth-set)")
+    v.add_argument("--text", action="store_true",
+                   help="export each clip with the transcript beside it (<id>.txt), offline (docs/transcript.md)")
     v.add_argument("-q", "--quiet", action="store_true")
     _add_timeline_options(v)
     v.set_defaults(func=cmd_eval)

@@ -118,8 +118,12 @@ def eval_rows(truth_dir: Path) -> list[dict]:
 
 def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps: int = 24, model=None,
                  pred_dir: str | Path | None = None, timeline=None, progress: bool = False,
-                 group_by: str | None = None) -> dict:
+                 group_by: str | None = None, text: bool = False) -> dict:
     """Run the streaming pipeline over every clip of a corpus-layout folder and score it.
+
+    With ``text``, a clip with its transcript beside it (``<id>.txt``) is exported the
+    transcript-aware way (:func:`live2d_sync.engine.transcript.track_file_with_text`, offline);
+    each clip's metrics then also say whether the transcript was used (``text_used``: 1 or 0).
 
     Returns ``{set: {"clips": {id: metrics}, "overall": metrics, "counts": Counts}}``. With
     ``pred_dir``, also writes each clip's Rhubarb-format JSON to ``pred_dir/<set>/`` (what
@@ -152,14 +156,24 @@ def evaluate_dir(truth_dir: str | Path, mouth_sets=("rhubarb", "canonical"), fps
             uid = r["id"]
             duration_ms = float(r["duration_s"]) * 1000.0
             truth = truth_frames(read_phones(truth_dir / f"{uid}.phones.tsv"), duration_ms, fps, ms)
-            track = track_file(truth_dir / f"{uid}.wav", fps, ms, model, timeline or TimelineConfig(),
-                               check_silent=False)
+            used = None
+            if text and (truth_dir / f"{uid}.txt").is_file():
+                from live2d_sync.engine.transcript import track_file_with_text
+
+                res = track_file_with_text(truth_dir / f"{uid}.wav", (truth_dir / f"{uid}.txt").read_text(
+                    encoding="utf-8"), fps, ms, model, timeline or TimelineConfig(), check_silent=False)
+                track, used = res.track, res.used_text
+            else:
+                track = track_file(truth_dir / f"{uid}.wav", fps, ms, model, timeline or TimelineConfig(),
+                                   check_silent=False)
             pred = np.zeros(len(truth), np.int64)      # frames past the track's end are rest
             n = min(len(truth), len(track.viseme))
             pred[:n] = track.viseme[:n]
             c = Counts(len(names)).add(truth, pred, closed, duration_ms / 1000.0)
             overall.merge(c)
             clips[uid] = c.metrics()
+            if used is not None:
+                clips[uid]["text_used"] = float(used)
             if group_by:
                 groups.setdefault(r[group_by], []).append(c)
             if pred_dir:
@@ -243,7 +257,9 @@ def markdown_table(results: dict, per_clip: bool = True) -> str:
         out += [f"### {ms} set", "", head.format("clip"), "|---|---|---|---|---|---|---|"]
         groups = [(f"{r['group_by']}={v} ({g['clips']} clip{'s' if g['clips'] != 1 else ''})", g["overall"])
                   for v, g in r.get("groups", {}).items()]
-        rows = [("**overall**", r["overall"])] + groups + (list(r["clips"].items()) if per_clip else [])
+        clips = [(f"{k} (transcript rejected: plain)" if m.get("text_used") == 0 else k, m)
+                 for k, m in r["clips"].items()]
+        rows = [("**overall**", r["overall"])] + groups + (clips if per_clip else [])
         for name, m in rows:
             out.append(f"| {name} | " + " | ".join(_fmt(m[k], k != "trans_ratio") for k in METRICS) + " |")
         out.append("")
