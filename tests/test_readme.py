@@ -2,7 +2,7 @@
 
 Every command in README.md's shell blocks (```bash, ```sh, ```shell, ```console) is run, in the
 README's order, in one scratch folder that holds the files the README names: `speech.wav` (a
-real clip from tests/data), the same clip as `speech.mp3`, `.flac` and `.ogg`, a `voices/`
+real clip from tests/data) with its transcript `speech.txt`, the same clip as `speech.mp3`, `.flac` and `.ogg`, a `voices/`
 folder tree, `puppet.psd`, and `../shared/data/real_dev` (the three clips of tests/data/real in
 the developer pack's layout). The README's ```python blocks are run with this Python in the
 same kind of folder. A command fails the test if it exits with an error or does not write the
@@ -106,6 +106,7 @@ def _prepare(tmp: Path) -> Path:
     work.mkdir()
     speech = DATA / "real" / "LJ001-0002.wav"
     shutil.copy(speech, work / "speech.wav")
+    shutil.copy(speech.with_suffix(".txt"), work / "speech.txt")
     audio, rate = sf.read(speech)
     for ext in ("flac", "ogg", "mp3"):
         sf.write(work / f"speech.{ext}", audio, rate)

@@ -604,21 +604,23 @@ def track_file(path: str | Path, fps: int = 24, mouth_set: str = "canonical", mo
     """Track of an audio file, decoded and processed block by block."""
     rate, blocks = iter_file_blocks(path)
     ls = LipSync(rate, fps, mouth_set, model, timeline)
-    peak = [0.0]
+    return _track(ls, FrameBlock.concat(_offline_blocks(ls, checked_blocks(path, blocks, ls, check_silent))), str(path))
 
-    def watched():
-        for b in blocks:
-            if len(b):
-                peak[0] = max(peak[0], float(b.max()), -float(b.min()))  # max |b| without a copy
-            yield b
-        if ls.duration_ms == 0:
-            raise AudioError(f"{path}: contains no audio samples")
-        # Before the silence check: one sample is too short to say anything of, silent or not.
-        if n_output_frames(ls.duration_ms, fps) == 0:
-            raise AudioError(f"{path}: too short: {ls.duration_ms:.3g} ms of audio; one frame at "
-                             f"{fps} fps needs more than {500 / fps:.1f} ms")
-        if check_silent and peak[0] < SILENT_PEAK:
-            raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak[0], 1e-12)):.0f} dBFS); "
-                             "there is no voice to follow")
 
-    return _track(ls, FrameBlock.concat(_offline_blocks(ls, watched())), str(path))
+def checked_blocks(path, blocks, ls: LipSync, check_silent: bool = True):
+    """A file's blocks passed through; once they end, an AudioError naming ``path`` if they held
+    no samples, less than one output frame, or (with ``check_silent``) no voice."""
+    peak = 0.0
+    for b in blocks:
+        if len(b):
+            peak = max(peak, float(b.max()), -float(b.min()))  # max |b| without a copy
+        yield b
+    if ls.duration_ms == 0:
+        raise AudioError(f"{path}: contains no audio samples")
+    # Before the silence check: one sample is too short to say anything of, silent or not.
+    if n_output_frames(ls.duration_ms, ls.fps) == 0:
+        raise AudioError(f"{path}: too short: {ls.duration_ms:.3g} ms of audio; one frame at "
+                         f"{ls.fps} fps needs more than {500 / ls.fps:.1f} ms")
+    if check_silent and peak < SILENT_PEAK:
+        raise AudioError(f"{path}: is silent (peak {20 * np.log10(max(peak, 1e-12)):.0f} dBFS); "
+                         "there is no voice to follow")
