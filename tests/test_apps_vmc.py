@@ -187,3 +187,29 @@ def test_it_follows_a_room_of_a_real_server_and_rests_after_the_stream():
             first[r.seq] = r.send_s - r.recv_s
     waits = np.array(list(first.values()))
     assert waits.min() >= 0 and np.median(waits) < 1 / 60 + 0.005
+
+
+def test_the_microphone_drives_vmc_through_the_engine(monkeypatch):
+    """--mic: the engine runs in-process on what the microphone hears (a stand-in device that
+    plays a WAV through sounddevice's callback API, as tests/test_server.py's client test does)."""
+    import sys
+
+    from test_server import _FakeMicrophone
+
+    from live2d_sync.apps.follow import follow_mic
+
+    with Receiver() as rx:
+        async def main():
+            loop = asyncio.get_running_loop()
+            heard = asyncio.Event()
+            monkeypatch.setitem(sys.modules, "sounddevice",
+                                _FakeMicrophone(CLIP, lambda: loop.call_soon_threadsafe(heard.set)))
+            mouth = Mouth([rig_of("vrm0")], 24, {rig_of("vrm0"): config_for("vrm0")})
+            sender = VMCSender(mouth, "127.0.0.1", rx.port, "vrm0")
+            await drive(mouth, lambda s: follow_mic(mouth, stop=heard, log=lambda *a: None), sender.send)
+        asyncio.run(main())
+        time.sleep(0.2)
+    assert len(rx.ticks) > 30 and rx.orphans == 0
+    assert all(list(v) == ["A", "I", "U", "E", "O"] for _, v in rx.ticks)
+    assert max(max(v.values()) for _, v in rx.ticks) > 0.3, "the heard speech opens the mouth"
+    assert max(rx.ticks[-1][1].values()) < 0.05, "the mouth rests when the microphone stops"
