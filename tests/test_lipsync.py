@@ -203,9 +203,9 @@ def test_a_quiet_recording_gets_the_mouth_of_a_loud_one(speech_16k):
     """The same speech 20 to 40 dB quieter (a mic with its gain low) shows the same mouths, its
     closures included: silence is read against the voice, not only against a fixed level, and
     the model is given the voice at the level it trained at."""
-    # A closure factor at which this 2 s clip shows several closures (at v6's own 1.11, as at
-    # v5's 1.2, it shows 2 closed frames where the truth has 8), so that losing one to the lower
-    # level counts.
+    # A closure factor at which this 2 s clip shows several closures (at v6's own 1.15, as at
+    # its earlier 1.11 and v5's 1.2, it shows 2 closed frames where the truth has 8), so that
+    # losing one to the lower level counts.
     timeline = TimelineConfig(closed_gain=1.5)
     loud = track_samples(speech_16k, 16000, 24, "rhubarb", timeline=timeline).viseme
     closed = MOUTH_SETS["rhubarb"].index(CLOSED["rhubarb"])
