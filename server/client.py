@@ -250,22 +250,32 @@ async def _mic_chunks(sample_rate: int, chunk_ms: float, device, stop: asyncio.E
                 return
 
 
-async def stream_mic(base_url: str, room: str, *, token: str | None = None, sample_rate: int | None = None,
-                     device=None, chunk_ms: float = 20.0, stop: asyncio.Event | None = None, **kw) -> StreamResult:
-    """Stream the default (or given) input device until ``stop`` is set."""
+def open_microphone(device=None, sample_rate: int | None = None) -> tuple[dict, int]:
+    """The input device's info and the rate to record at: 16 kHz, the engine's own rate (no
+    resampling, which holds back 6-20 ms), where the device allows it. LookupError, with a
+    message that ends ready for "or ...", when there is no such device."""
     import sounddevice as sd
     try:
         info = sd.query_devices(device, "input")
     except (sd.PortAudioError, ValueError) as e:
-        raise StreamError("no_microphone", f"no microphone to record from ({e}); pick one with --device "
-                          "(`python -m sounddevice` lists them) or stream a file with --file") from None
+        raise LookupError(f"no microphone to record from ({e}); pick one with --device "
+                          "(`python -m sounddevice` lists them)") from None
     if sample_rate is None:
-        # 16 kHz is the engine's rate: no resampling on the server (which holds back 6-20 ms).
         try:
             sd.check_input_settings(device, channels=1, dtype="int16", samplerate=16000)
             sample_rate = 16000
         except Exception:
             sample_rate = int(info["default_samplerate"])
+    return info, sample_rate
+
+
+async def stream_mic(base_url: str, room: str, *, token: str | None = None, sample_rate: int | None = None,
+                     device=None, chunk_ms: float = 20.0, stop: asyncio.Event | None = None, **kw) -> StreamResult:
+    """Stream the default (or given) input device until ``stop`` is set."""
+    try:
+        _, sample_rate = open_microphone(device, sample_rate)
+    except LookupError as e:
+        raise StreamError("no_microphone", f"{e} or stream a file with --file") from None
     stop = stop or asyncio.Event()
     url = ws_url(base_url, "/v1/stream", room, token)
     return await publish(url, _mic_chunks(sample_rate, chunk_ms, device, stop), sample_rate, "pcm16", 1, **kw)

@@ -292,20 +292,11 @@ async def follow_file(mouth: Mouth, path: str | Path, *, fps: int = 24, stop: as
 async def follow_mic(mouth: Mouth, *, fps: int = 24, device=None, sample_rate: int | None = None,
                      stop: asyncio.Event, chunk_ms: float = 20.0, log: Log = print) -> None:
     """The engine in-process on the microphone, until ``stop``."""
-    import sounddevice as sd
-
-    from server.client import _mic_chunks
+    from server.client import _mic_chunks, open_microphone
     try:
-        info = sd.query_devices(device, "input")
-    except (sd.PortAudioError, ValueError) as e:
-        raise FollowError(f"no microphone to record from ({e}); pick one with --device "
-                          "(`python -m sounddevice` lists them) or use --file") from None
-    if sample_rate is None:
-        try:
-            sd.check_input_settings(device, channels=1, dtype="int16", samplerate=16000)
-            sample_rate = 16000
-        except Exception:
-            sample_rate = int(info["default_samplerate"])
+        info, sample_rate = open_microphone(device, sample_rate)
+    except LookupError as e:
+        raise FollowError(f"{e} or use --file") from None
     ls = _new_engine(sample_rate, fps)
     mouth.set_fps(fps)
     log(f"listening to {info['name']} at {sample_rate} Hz")
