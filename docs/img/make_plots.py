@@ -30,7 +30,8 @@ def closure_tradeoff() -> None:
     grid = {0.6: (69.2, 79.6, 45.5, 55.7), 0.8: (69.3, 79.5, 53.5, 53.2), 1.0: (68.9, 79.1, 62.3, 47.7),
             1.1: (68.8, 78.9, 65.1, 45.8), 1.2: (68.6, 78.7, 66.3, 43.7), 1.3: (68.5, 78.5, 67.6, 42.4),
             1.5: (68.3, 78.1, 70.9, 40.1), 2.0: (67.5, 77.1, 75.2, 35.1), 2.5: (66.6, 76.1, 77.3, 32.1)}
-    fine = {1.09: (64.6, 45.8), 1.10: (65.1, 45.8), 1.11: (65.1, 45.5), 1.12: (65.3, 45.2), 1.13: (65.7, 44.9)}
+    fine = {1.09: (64.6, 45.8), 1.10: (65.1, 45.8), 1.11: (65.1, 45.5), 1.12: (65.3, 45.2), 1.13: (65.7, 44.9),
+            1.15: (65.9, 44.2)}  # 1.15: the model's factor since 2026-12-21 (eval/v6_115)
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.4), gridspec_kw={"width_ratios": [1.25, 1]})
 
     a.fill_between([65, 80], 45, 60, color=GREEN, alpha=0.10, lw=0)
@@ -45,8 +46,10 @@ def closure_tradeoff() -> None:
             continue
         a.annotate(f"{k:g}", (grid[k][2], grid[k][3]), textcoords="offset points", xytext=(5, 3),
                    fontsize=8, color=BLUE)
-    a.plot(fine[1.11][0], fine[1.11][1], "*", color=BLUE, ms=14, mec="k", mew=0.6,
-           label="v6 as shipped (factor 1.11)", zorder=5)
+    a.plot(fine[1.15][0], fine[1.15][1], "*", color=BLUE, ms=14, mec="k", mew=0.6,
+           label="v6 as shipped (1.15, chosen on held-out synthetic voices)", zorder=5)
+    a.plot(fine[1.11][0], fine[1.11][1], "o", color=BLUE, ms=7, mfc="none", mew=1.5,
+           label="v6 at 1.11 (its factor until 2026-12-21)", zorder=5)
     a.plot(64.0, 45.0, "D", color=ORANGE, ms=8, mec="k", mew=0.6,
            label="Rhubarb Lip Sync 1.14, offline, with transcript")
     a.plot(56.2, 49.0, "s", color=ORANGE, ms=7, mfc="none", mew=1.5,
@@ -54,7 +57,7 @@ def closure_tradeoff() -> None:
     a.plot(65.7, 43.7, "^", color=GREY, ms=7, label="v5 at its factor (1.2)")
     a.plot(67.4, 40.8, "v", color=GREY, ms=7, label="v4 at its factor (1.5)")
     a.set_xlim(44, 80)
-    a.set_ylim(30, 60)
+    a.set_ylim(16, 60)
     a.set_xlabel("closures found within a frame (closed R±1, %)")
     a.set_ylabel("closed mouths shown that are right (closed P, %)")
     a.set_title("Closures: found against right")
@@ -64,8 +67,8 @@ def closure_tradeoff() -> None:
     b.plot(f, [grid[k][0] for k in f], "-s", color=PURPLE, ms=4, label="v6, strict")
     b.axhline(78.2, color=ORANGE, lw=1.2, ls="--", label="Rhubarb ±1 (78.2)")
     b.axhline(62.2, color=ORANGE, lw=1.2, ls=":", label="Rhubarb strict (62.2)")
-    b.axvline(1.11, color=BLUE, lw=1, ls="--")
-    b.text(1.13, 73.5, "shipped\n1.11", color=BLUE, fontsize=8)
+    b.axvline(1.15, color=BLUE, lw=1, ls="--")
+    b.text(1.18, 73.5, "shipped\n1.15", color=BLUE, fontsize=8)
     b.set_xlabel("closure factor (--closed-gain)")
     b.set_ylabel("frames right (%)")
     b.set_ylim(60, 82)
@@ -172,7 +175,7 @@ def quiet_recordings() -> None:
                [None, None, 76.7, 74.2, 70.8], [None, None, 60.8, 56.0, 55.8]),
               ("v4, default timeline", GREEN, "-^",
                [78.4, 78.4, 77.0, 75.4, 74.8], [67.4, 66.9, 63.2, 61.3, 62.1]),
-              ("v6 (shipped), default timeline", BLUE, "-o",
+              ("v6 at 1.11 (its factor until 2026-12-21), default timeline", BLUE, "-o",
                [78.9, 78.8, 77.5, 76.3, 76.0], [65.1, 64.2, 59.8, 60.0, 58.1])]
     for name, c, st, pm1, rpm1 in series:
         xs = [d for d, v in zip(db, pm1) if v is not None]
@@ -198,13 +201,13 @@ def by_label_source() -> None:
     groups = ["32 LJSpeech\n(pocketsphinx labels)", "4 MFA\n(MFA's alignment)", "2 praatIO\n(praatIO's tiers)"]
     measures = ["strict", "±1", "closed R±1", "closed P"]
     rh = [[66.9, 81.9, 66.6, 49.6], [56.4, 68.5, 18.0, 44.4], [71.6, 83.8, 50.0, 25.0]]
-    v6 = [[70.1, 80.1, 62.8, 48.5], [65.2, 75.3, 72.0, 38.8], [73.0, 79.7, 100.0, 30.8]]
+    v6 = [[70.0, 80.1, 63.6, 47.3], [65.0, 75.0, 73.0, 37.2], [73.0, 79.7, 100.0, 30.8]]  # at 1.15
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.8), sharey=True)
     w = 0.38
     for ax, g, r, v in zip(axes, groups, rh, v6):
         xs = range(len(measures))
         ax.bar([x - w / 2 for x in xs], r, w, color=ORANGE, label="Rhubarb (WebAssembly port)")
-        ax.bar([x + w / 2 for x in xs], v, w, color=BLUE, label="v6")
+        ax.bar([x + w / 2 for x in xs], v, w, color=BLUE, label="v6 (factor 1.15)")
         ax.set_xticks(list(xs), measures, fontsize=8)
         ax.set_title(g, fontsize=9)
         ax.set_ylim(0, 105)
