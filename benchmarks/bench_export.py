@@ -5,6 +5,10 @@ child process and reports its CPU time (user + system, so thread pools count too
 the audio's length, for each format; then a per-stage split measured in-process.
 
     python benchmarks/bench_export.py [--minutes 10] [--real-dev ../shared/data/real_dev] [--model M.onnx]
+    python benchmarks/bench_export.py --no-pauses     # the same speech with its pauses taken out
+
+``--no-pauses`` drops every 10 ms window quieter than 35 dB under the clip's loudest, so the
+file is one long run of speech with no pause where the engine could reset the LSTM.
 """
 import argparse
 import os
@@ -25,8 +29,18 @@ from machine import describe, lstm_flops_per_hop
 HERE = Path(__file__).resolve().parent
 
 
-def speech(real_dev: Path, minutes: float) -> np.ndarray:
+def without_pauses(x: np.ndarray, rate: int = 16000, below_db: float = 35.0) -> np.ndarray:
+    """``x`` with every 10 ms window more than ``below_db`` under its loudest window removed."""
+    n = rate // 100
+    w = x[: len(x) // n * n].reshape(-1, n)
+    db = 10 * np.log10(np.mean(w.astype(np.float64) ** 2, axis=1) + 1e-12)
+    return w[db > db.max() - below_db].reshape(-1)
+
+
+def speech(real_dev: Path, minutes: float, pauses: bool = True) -> np.ndarray:
     clips = [sf.read(p, dtype="float32")[0] for p in sorted(real_dev.glob("*.wav"))]
+    if not pauses:
+        clips = [without_pauses(c) for c in clips]
     one = np.concatenate(clips)
     reps = int(np.ceil(minutes * 60 * 16000 / len(one)))
     return np.tile(one, reps)[: int(minutes * 60 * 16000)]
@@ -46,11 +60,12 @@ def main():
     ap.add_argument("--real-dev", default=str(HERE.parents[1] / "shared" / "data" / "real_dev"))
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--model", default=None, help="an .onnx model in place of the shipped one")
+    ap.add_argument("--no-pauses", action="store_true", help="take the speech's pauses out (see above)")
     ap.add_argument("--memory-minutes", type=float, nargs="*", default=[10, 60],
                     help="also report the export process's peak memory for files this long")
     a = ap.parse_args()
     model_args = ["--model", a.model] if a.model else []
-    audio = speech(Path(a.real_dev), a.minutes)
+    audio = speech(Path(a.real_dev), a.minutes, pauses=not a.no_pauses)
     seconds = len(audio) / 16000
     with tempfile.TemporaryDirectory() as tmp:
         wav = Path(tmp) / "speech.wav"
@@ -60,7 +75,7 @@ def main():
                 f"from live2d_sync.engine.model import load_model; load_model({a.model!r})"]
         startup = min(child_cpu(base)[0] for _ in range(a.repeat))
         print(describe())
-        print(f"audio: {seconds / 60:.1f} min of speech; process start-up (imports + model load): "
+        print(f"audio: {seconds / 60:.1f} min of speech{' without its pauses' if a.no_pauses else ''}; process start-up (imports + model load): "
               f"{startup:.2f} s CPU\n")
         print("| format | CPU s (whole process) | x real time | CPU s without start-up | x real time |")
         print("|---|---|---|---|---|")

@@ -400,3 +400,53 @@ def test_nan_in_a_file_is_an_error_naming_the_file(tmp_path, speech_16k):
     sf.write(tmp_path / "take.wav", x, 16000, subtype="FLOAT")
     with pytest.raises(AudioError, match=r"take\.wav: contains NaN or infinite samples"):
         track_file(tmp_path / "take.wav")
+
+
+def _talking_on(speech, seconds=22.0):
+    """Real speech with its pauses taken out, repeated: a voice that never stops for breath."""
+    w = speech[: len(speech) // 160 * 160].reshape(-1, 160)
+    db = 10 * np.log10(np.mean(w.astype(np.float64) ** 2, axis=1) + 1e-12)
+    voiced = w[db > db.max() - 35].reshape(-1)
+    return np.tile(voiced, int(np.ceil(seconds * 16000 / len(voiced))))[: int(seconds * 16000)]
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.lists(st.integers(1, 24000), min_size=1, max_size=6))
+def test_streaming_equals_offline_through_speech_without_pauses(speech_16k, sizes):
+    """A voice that never pauses still gets a fresh state every REFRESH_HOPS (warmed up on the
+    hops before it), in a stream as in a file: any chunking gives the file's exact frames."""
+    audio = _talking_on(speech_16k)
+    track = track_samples(audio, 16000, 24, "rhubarb")
+    frames = stream(audio, sizes, fps=24, mouth_set="rhubarb")
+    assert [f.to_dict() for f in frames] == [f.to_dict() for f in track.frames]
+
+
+def test_push_many_equals_single_streams_through_speech_without_pauses(speech_16k):
+    from live2d_sync.engine.lipsync import push_many
+
+    a = _talking_on(speech_16k)
+    b = np.concatenate([speech_16k[:7000], a])
+    many, got = [LipSync(), LipSync()], [[], []]
+    for i in range(0, len(b), 3200):
+        outs = push_many([(many[0], a[i:i + 3200]), (many[1], b[i:i + 3200])])
+        for k in range(2):
+            got[k] += outs[k]
+    for k, audio in enumerate((a, b)):
+        got[k] += many[k].flush()
+        assert [f.to_dict() for f in got[k]] == [f.to_dict() for f in track_samples(audio).frames]
+
+
+def test_a_file_without_pauses_runs_in_pieces_that_show_what_one_long_run_shows(speech_16k, monkeypatch):
+    """The offline path cuts pause-free speech at the refreshes (so its pieces run side by
+    side), and the warmed-up state shows almost every frame as one unbroken run would."""
+    from live2d_sync.engine import lipsync
+
+    audio = _talking_on(speech_16k, 30.0)
+    ls = LipSync()
+    pieces = ls._pieces(ls.features_for(audio))
+    assert len(pieces) >= 3 and all(len(f) <= lipsync.REFRESH_HOPS + lipsync.WARMUP_HOPS for f, _, _ in pieces)
+    refreshed = track_samples(audio, 16000, 24, "rhubarb")
+    monkeypatch.setattr(lipsync, "REFRESH_HOPS", 10 ** 9)
+    unbroken = track_samples(audio, 16000, 24, "rhubarb")
+    assert np.mean(refreshed.viseme == unbroken.viseme) >= 0.995
+    assert np.abs(refreshed.probabilities - unbroken.probabilities).max() < 0.1

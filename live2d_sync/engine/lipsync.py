@@ -35,6 +35,13 @@ NOISE_MARGIN_DB = 4.0
 # cutting a file at its pauses lets the offline path run the pieces side by side through the
 # LSTM, far cheaper than one long sequence (see docs/experiments.md, export speed).
 STATE_RESET_QUIET_MS = 300
+# Speech with no such pause gets a fresh state every this many hops all the same, warmed up on
+# the WARMUP_HOPS before it (after 1 s of the voice the LSTM's state is, for what the mouth
+# shows, the state it had): a file's pieces are then never longer than this, so the offline
+# path runs them side by side however the voice talks. A stream does the same (1/8 more LSTM
+# steps in speech that never pauses). See docs/experiments.md, pause-free speech.
+REFRESH_HOPS = 800
+WARMUP_HOPS = 100
 # The offline path batches the pieces of this many hops of audio at a time (5 minutes: 3
 # MB of features), so memory stays flat on files of hours.
 BATCH_HOPS = 30000
@@ -198,6 +205,8 @@ class LipSync:
         self._hold.reset()
         self._state = self.model.initial_state(1)
         self._quiet_run = 0           # feature frames below the silence level, up to now
+        self._since_reset = 0         # feature frames since the LSTM state last started afresh
+        self._warm_tail = np.zeros((0, self.features_cfg.dim), np.float32)  # the last WARMUP_HOPS model inputs
         self._samples_in = 0          # at the input rate
         self._samples_model = 0       # at the model rate
         self._steps = 0               # feature frames through the model
@@ -244,31 +253,57 @@ class LipSync:
             feats = match_voice_level(feats, peak, floor, self.features_cfg)
         return feats, silent
 
-    def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool]]:
-        """New feature frames -> the model's input, cut at the reset points: [(frames, starts
-        after a reset)]. Every frame passes here once, in order, before its prediction is used."""
+    def _cuts(self, n: int, resets: list[int]) -> list[tuple[int, int]]:
+        """Where the state starts afresh in the next ``n`` frames: [(offset, warm-up frames)],
+        the pause resets (no warm-up) and, between them, a refresh every ``REFRESH_HOPS``."""
+        cuts, s, pos = [], self._since_reset, 0
+        for r in resets + [n]:
+            while pos + REFRESH_HOPS - s < r:     # a refresh falls before the next reset
+                pos += REFRESH_HOPS - s
+                cuts.append((pos, WARMUP_HOPS))
+                s = 0
+            s += r - pos
+            pos = r
+            if r < n:
+                cuts.append((r, 0))
+                s = 0
+        self._since_reset = s
+        return cuts
+
+    def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool, int]]:
+        """New feature frames -> the model's input, cut where the state starts afresh:
+        [(frames, starts afresh, warm-up frames leading them)]. A refreshed piece begins with
+        the WARMUP_HOPS frames before its cut, whose outputs are dropped. Every frame passes
+        here once, in order, before its prediction is used."""
         feats, silent = self._read_level(feats)
-        bounds = [0] + self._reset_points(silent) + [len(feats)]
-        return [(feats[a:b], k > 0) for k, (a, b) in enumerate(zip(bounds, bounds[1:]))]
+        cuts = self._cuts(len(feats), self._reset_points(silent))
+        before = np.concatenate([self._warm_tail, feats]) if any(w for _, w in cuts) else None
+        pieces = [(feats[:cuts[0][0] if cuts else len(feats)], False, 0)]
+        for k, (a, warm) in enumerate(cuts):
+            b = cuts[k + 1][0] if k + 1 < len(cuts) else len(feats)
+            lead = before[len(self._warm_tail) + a - warm:len(self._warm_tail) + a] if warm else feats[:0]
+            pieces.append((np.concatenate([lead, feats[a:b]]) if warm else feats[a:b], True, len(lead)))
+        self._warm_tail = np.concatenate([self._warm_tail, feats])[-WARMUP_HOPS:]
+        return pieces
 
     def _run_model(self, feats: np.ndarray) -> np.ndarray:
         """The model over feature frames, resetting the state at long pauses; (n, classes)."""
         return np.concatenate(self._piece_probs(self._pieces(feats)))
 
-    def _piece_rows(self, pieces: list[tuple[np.ndarray, bool]]) -> list[tuple[np.ndarray, tuple]]:
+    def _piece_rows(self, pieces: list[tuple[np.ndarray, bool, int]]) -> list[tuple[np.ndarray, tuple]]:
         """Rows for :func:`_run_rows`: the first piece goes on from the stream's state unless it
-        starts after a reset; every later piece starts afresh."""
+        starts afresh; every later piece starts afresh."""
         return [(f, self._state if k == 0 and not fresh else self.model.initial_state(1))
-                for k, (f, fresh) in enumerate(pieces)]
+                for k, (f, fresh, _) in enumerate(pieces)]
 
-    def _piece_probs(self, pieces: list[tuple[np.ndarray, bool]]) -> list[np.ndarray]:
-        """Model output of consecutive pieces of the stream, each flagged when it starts after
-        a reset. The first piece continues the stream's state, the others start afresh, so
-        they are independent and run side by side; the last leaves its state for what follows."""
+    def _piece_probs(self, pieces: list[tuple[np.ndarray, bool, int]]) -> list[np.ndarray]:
+        """Model output of consecutive pieces of the stream, their warm-up frames' dropped. The
+        first piece continues the stream's state, the others start afresh, so they are
+        independent and run side by side; the last leaves its state for what follows."""
         out = _run_rows(self.model, self._piece_rows(pieces))
         if out:
             self._state = out[-1][1]
-        return [p for p, _ in out]
+        return [p[warm:] for (p, _), (_, _, warm) in zip(out, pieces)]
 
     def _model_step(self, feats: np.ndarray, probs: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -523,6 +558,12 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
     """Push audio to many streams sharing one model, batching their features and LSTM steps;
     each stream gets exactly the frames its own ``push`` would give (see :func:`_run_rows`).
     """
+    return [ls.frames(b) for (ls, _), b in zip(streams, push_many_blocks(streams))]
+
+
+def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameBlock]:
+    """:func:`push_many` as array blocks, one per stream (what its ``push_block`` would give):
+    the server encodes its events from these without making a Frame per frame."""
     windows = [ls.windows_for(x) for ls, x in streams]
     # One feature computation for every stream's new windows (rows are independent).
     feats: list[np.ndarray] = [np.zeros((0, 0))] * len(streams)
@@ -543,20 +584,21 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
         by_model.setdefault(id(ls.model), []).append(i)
     for idx in by_model.values():
         # Every stream's pieces (cut at its pauses) are rows of one batched run.
-        rows, owner = [], []
+        rows, owner, warm = [], [], []
         for i in idx:
-            piece_rows = streams[i][0]._piece_rows(streams[i][0]._pieces(feats[i]))
-            rows += piece_rows
-            owner += [i] * len(piece_rows)
+            pieces = streams[i][0]._pieces(feats[i])
+            rows += streams[i][0]._piece_rows(pieces)
+            owner += [i] * len(pieces)
+            warm += [w for _, _, w in pieces]
         # All at once: a round is a few hops per stream, and one call serves every stream.
         results = _run_rows(streams[idx[0]][0].model, rows, max_rows=max(1, len(rows)))
         probs: dict[int, list[np.ndarray]] = {i: [] for i in idx}
-        for i, (p, state) in zip(owner, results):
-            probs[i].append(p)
+        for i, (p, state), w in zip(owner, results, warm):
+            probs[i].append(p[w:])
             streams[i][0]._state = state      # the stream's last piece leaves its state
         for i in idx:
             out[i] = streams[i][0].frames_from(feats[i], np.concatenate(probs[i]))
-    return [ls.frames(b) for (ls, _), b in zip(streams, out)]
+    return out
 
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
@@ -575,11 +617,11 @@ def _offline_blocks(ls: LipSync, blocks) -> list[FrameBlock]:
     pending = 0
     for b in blocks:
         feats = ls.features_for(b)
-        for k, (f, fresh) in enumerate(ls._pieces(feats)):
+        for k, (f, fresh, warm) in enumerate(ls._pieces(feats)):
             if k == 0 and parts:
                 parts[-1][0].append(f)                 # the piece goes on from the last block
             else:
-                parts.append(([f], fresh))
+                parts.append(([f], fresh, warm))
         pending += len(feats)
         if pending >= BATCH_HOPS:
             out += _run_parts(ls, parts)
@@ -590,8 +632,8 @@ def _offline_blocks(ls: LipSync, blocks) -> list[FrameBlock]:
 
 
 def _run_parts(ls: LipSync, parts) -> list[FrameBlock]:
-    pieces = [(np.concatenate(fs), fresh) for fs, fresh in parts]
-    return [ls.frames_from(f, p) for (f, _), p in zip(pieces, ls._piece_probs(pieces))]
+    pieces = [(np.concatenate(fs), fresh, warm) for fs, fresh, warm in parts]
+    return [ls.frames_from(f[warm:], p) for (f, _, warm), p in zip(pieces, ls._piece_probs(pieces))]
 
 
 def _track(ls: LipSync, block: FrameBlock, name: str) -> Track:
