@@ -52,7 +52,8 @@ def _synthetic(script, durations, lead=15, tail=15, p_hit=0.6, seed=0):
     rng = np.random.default_rng(seed)
     truth = [0] * lead
     for s in np.flatnonzero(script.kind == PHONE):
-        truth += [s] * int(durations[len(truth) % len(durations)])
+        # (a closure's states but its last are passed in one hop each)
+        truth += [s] * (int(durations[len(truth) % len(durations)]) if script.stay[s] else 1)
     truth += [0] * tail
     T = len(truth)
     P = rng.dirichlet(np.ones(N_JOINT), size=T) * (1 - p_hit)
@@ -93,6 +94,138 @@ def test_banded_viterbi_equals_the_full_search():
     full = viterbi(E, script, AlignParams(band=10 ** 6))
     banded = viterbi(E, script, AlignParams(band=64))
     assert full.states.tolist() == banded.states.tolist()
+
+
+def _reference_viterbi(E, script, params):
+    """The graph of align.viterbi searched the plain way: every state, every hop, each state's
+    predecessors listed (stay, unless it is a closure's state but the last; advance; a jump over
+    the optional states before it; from the gap before the word before, skipping it), and the
+    same end rule. -> (states, score)."""
+    S, T = script.n_states, len(E)
+    kind, col = script.kind, script.col
+    opt = kind != PHONE
+    enter = np.where(kind == GARBAGE, -params.garbage_enter, np.where(kind == SIL, -params.silence_enter, 0.0))
+    sil = np.flatnonzero(kind == SIL)
+    preds = []
+    for s in range(S):
+        p = [(s, 0.0, 0)] if script.stay[s] else []
+        if s >= 1:
+            p.append((s - 1, enter[s], 1))
+        if s >= 2 and opt[s - 1]:
+            p.append((s - 2, enter[s], 2))
+        if s >= 3 and opt[s - 1] and opt[s - 2]:
+            p.append((s - 3, enter[s], 3))
+        if kind[s] == SIL and s != sil[0]:
+            p.append((sil[np.searchsorted(sil, s) - 1] + 1, -params.word_skip, 4))
+        preds.append(p)
+    delta = np.full(S, -np.inf)
+    delta[:3] = E[0, col[:3]] + np.where(np.arange(3) > 0, enter[:3], 0.0)
+    back = np.zeros((T, S), np.int64)
+    for t in range(1, T):
+        new = np.full(S, -np.inf)
+        for s in range(S):
+            best, arg = -np.inf, s
+            for q, w, _ in preds[s]:
+                if delta[q] + w > best:
+                    best, arg = delta[q] + w, q
+            new[s] = best + E[t, col[s]]
+            back[t, s] = arg
+        delta = new
+    remaining = len(script.words) - script.word + (kind == PHONE)
+    remaining[-3:] = np.where(kind[-3:] == PHONE, 0, remaining[-3:])
+    total = delta - params.word_skip * remaining
+    s = int(total.argmax())
+    score = float(total[s])
+    states = [s]
+    for t in range(T - 1, 0, -1):
+        s = int(back[t, s])
+        states.append(s)
+    return np.array(states[::-1]), score
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 16, 32])
+@pytest.mark.parametrize("case", ["word left out", "noise between words"])
+def test_viterbi_is_the_exact_search_of_its_graph(chunk, case):
+    """The chunked numpy search (band moved per chunk of hops, backpointers read per chunk)
+    finds the path the plain search of the same graph finds, word skips and garbage included."""
+    said = build_script(pronounce("my bed popped the ball"))
+    P, truth = _synthetic(said, [6, 8, 5])
+    if case == "word left out":
+        script = build_script(pronounce("my bed popped purple umbrella the ball"))
+    else:
+        script = said
+        cut = int(np.flatnonzero(said.word[truth] == 3)[-1]) + 1         # after "popped"
+        noise = np.full((25, N_JOINT), 0.1 / N_JOINT)
+        noise[:, JOINT.index(("Ee", "C"))] += 0.9
+        P = np.concatenate([P[:cut], noise, P[cut:]])
+    silent = np.zeros(len(P), bool)
+    silent[:6] = True
+    params = AlignParams(band=10 ** 6, recentre_hops=chunk)
+    E = emissions(P, silent, params)
+    al = viterbi(E, script, params)
+    ref_states, ref_score = _reference_viterbi(E, script, params)
+    assert (al.skipped_words >= 1) if case == "word left out" else (al.garbage_share > 0)
+    assert al.states.tolist() == ref_states.tolist()
+    assert abs(al.score - ref_score) < 1e-4 * abs(ref_score)
+
+
+def test_a_closure_lasts_at_least_its_minimum():
+    from live2d_sync.engine.transcript.align import CLOSURE_MIN_HOPS
+
+    closed = JOINT.index(("M", "A"))
+    script = build_script(pronounce("a map"))
+    c = np.flatnonzero(script.col == closed)
+    assert len(c) == 2 * CLOSURE_MIN_HOPS                       # M and P, each a run of states
+    assert script.stay[c].tolist() == ([False] * (CLOSURE_MIN_HOPS - 1) + [True]) * 2
+    assert build_script(pronounce("a map"), closure_hops=1).stay.all()
+    # The model hears the P for two hops only: the path still gives it the minimum.
+    said = build_script(pronounce("a map"), closure_hops=1)
+    P, truth = _synthetic(said, [8])
+    p_hops = np.flatnonzero(np.array(said.phone, dtype=object)[truth] == "P")
+    P[p_hops[2:]] = P[p_hops[2:] - 10]                           # the rest of it sounds like the vowel
+    al = viterbi(emissions(P, np.zeros(len(P), bool), AlignParams()), script)
+    runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], (script.col[al.states] == closed).astype(int), [0]]))))[::2]
+    assert len(runs) == 2 and (runs >= CLOSURE_MIN_HOPS).all()
+
+
+def test_a_frame_shows_a_closure_that_covers_a_third_of_it():
+    from live2d_sync.engine.transcript import closure_frames
+
+    def frames(hops, n_hops=40, n_frames=16, cover=1 / 3):
+        mask = np.zeros(n_hops, bool)
+        mask[hops[0]:hops[1]] = True
+        return sorted(set(closure_frames(mask, 10, 24, n_frames, cover).tolist()))
+
+    # 24 fps: frame k spans [41.7 k, 41.7 (k + 1)) ms; a third of it is 13.9 ms.
+    assert frames((5, 9)) == [1]                 # 50-90 ms: 6.7 ms of frame 2 is too little
+    assert frames((2, 9)) == [0, 1]              # 20-90 ms: 21.7 ms of frame 0
+    assert frames((2, 9), cover=0.6) == [1]      # (frame 1 holds the middle)
+    assert frames((7, 8)) == [1]                 # one hop: the frame holding its middle
+    assert frames((38, 40), n_frames=9) == []    # past the track's end: nothing
+    assert frames((0, 0)) == []
+
+
+def test_a_stop_after_a_pause_closes_the_lips_before_its_burst():
+    from live2d_sync.engine.transcript import stop_closure_phase
+    from live2d_sync.engine.transcript.align import Alignment, joint_labels
+
+    script = build_script(pronounce("my bed"), closure_hops=1)
+    phones = np.flatnonzero(script.kind == PHONE)
+    b = int(phones[[script.phone[i] for i in phones].index("B")])
+    m = int(phones[0])
+    gap_before_b = b - 2                          # the silence between the words
+    states = [0] * 20 + [m] * 6 + list(range(m + 1, gap_before_b)) * 5
+    states = sorted(states) + [gap_before_b] * 20 + [b] * 2 + [b + 1] * 8 + [b + 2] * 4 + [b + 3] * 10
+    al = Alignment(np.array(states), 0.0, 0.0, 0.0, 0)
+    P = np.full((len(states), N_JOINT), 1 / N_JOINT)
+    joint = joint_labels(al, script, P, 10)
+    out = stop_closure_phase(joint, al, script, 10, ms=60)
+    closed = JOINT.index(("M", "A"))
+    first_b = states.index(b)
+    assert (out[first_b - 6:first_b] == closed).all()       # 60 ms of the pause before B
+    assert (out[:first_b - 6] == joint[:first_b - 6]).all()  # and nothing else: not before M
+    assert (out[first_b:] == joint[first_b:]).all()
+    assert (joint[first_b - 6:first_b] != closed).all()      # (the input is not changed)
 
 
 # --- files ----------------------------------------------------------------------------------------

@@ -26,18 +26,29 @@ from ..audio import AudioWarning, iter_file_blocks
 from ..lipsync import FrameBlock, LipSync, Track, _offline_blocks, _track, checked_blocks
 from ..timeline import MinimumHold, TimelineConfig
 from ..visemes import CLOSED, MOUTH_SETS, joint_to_set_matrix
-from .align import GARBAGE, AlignParams, Alignment, build_script, emissions, joint_labels, viterbi
+from .align import GARBAGE, PHONE, AlignParams, Alignment, build_script, emissions, joint_labels, viterbi
 from .pronounce import pronounce, words_of
 
-__all__ = ["track_file_with_text", "TextResult", "TranscriptMismatch", "AlignParams", "MISMATCH_MARGIN",
+__all__ = ["track_file_with_text", "align_file", "TextResult", "TranscriptMismatch", "AlignParams", "MISMATCH_MARGIN",
            "pronounce", "words_of", "text_for", "build_script_for"]
 
 # A path whose emissions fall on average more than this (natural log per hop) under the
 # model's best class per hop is not the transcript of this audio. Picked on synthetic speech
-# (benchmarks/transcript_mismatch.py on data/heldout_text, docs/transcript.md): right
-# transcripts from -0.62 to -0.11 (median -0.28), another sentence's from -1.41 to -0.50
-# (median -1.04); just under the lowest right one, so a right transcript is kept.
-MISMATCH_MARGIN = -0.65
+# (benchmarks/transcript_mismatch.py on data/heldout_text, docs/transcript.md): with closures of
+# at least CLOSURE_MIN_HOPS, right transcripts from -0.64 to -0.11 (median -0.29), another
+# sentence's from -1.37 to -0.58 (median -0.94); under the lowest right one with room for real
+# recordings, whose margins run lower (the test's LJ001-0002 reads -0.65), so a right
+# transcript is kept.
+MISMATCH_MARGIN = -0.70
+
+# A frame shows a closure that covers at least this share of its time (a third: 14 ms at 24 fps),
+# not only one whose centre it holds: the aligned closure's edges are a frame or so uncertain,
+# and a 40-80 ms closure sampled at frame centres alone is often shown short or not at all.
+# Picked on synthetic speech (docs/transcript.md), not on real_dev.
+CLOSURE_COVER = 1 / 3
+# A B or P after a pause closes the lips this long before its burst (a stop's closure, 50-100
+# ms; its silence is heard as the pause): see stop_closure_phase. Picked on synthetic speech.
+STOP_CLOSURE_MS = 60.0
 
 
 class TranscriptMismatch(AudioWarning):
@@ -98,9 +109,61 @@ def _hop_probs(ls: _Recording) -> tuple[np.ndarray, np.ndarray]:
     return probs, silent
 
 
-def _aligned_frames(ls: LipSync, plain: Track, probs: np.ndarray, silent: np.ndarray, joint: np.ndarray
-                    ) -> np.ndarray:
+def stop_closure_phase(joint: np.ndarray, al: Alignment, script, hop_ms: float, ms: float = STOP_CLOSURE_MS
+                       ) -> np.ndarray:
+    """Per-hop joint classes with the silent closure of a B or P that follows a pause shown
+    closed: up to ``ms`` of the pause (silence or garbage hops) just before the stop's
+    aligned hops take its class. The lips close before the burst, but that closure sounds
+    like the pause, so the path gives it to the pause and the stop keeps only its burst.
+    Returns a new array."""
+    out = joint.copy()
+    st = al.states
+    if len(st) < 2:
+        return out
+    n = int(round(ms / hop_ms))
+    gap = script.kind[st] != PHONE
+    stop = np.isin(np.asarray(script.phone, dtype=object), ("B", "P"))
+    a = np.flatnonzero(gap[:-1] & ~gap[1:]) + 1                # first hop of a phone after a pause
+    a = a[stop[st[a]]]
+    if not len(a) or n <= 0:
+        return out
+    for start in a.tolist():
+        lo = start
+        while lo > 0 and start - lo < n and gap[lo - 1]:
+            lo -= 1
+        out[lo:start] = script.col[st[start]]
+    return out
+
+
+def closure_frames(is_closed: np.ndarray, hop_ms: float, fps: int, n_frames: int, cover: float = CLOSURE_COVER
+                   ) -> np.ndarray:
+    """Frames that show a closure of the per-hop (``hop_ms``) mask ``is_closed``, beyond those
+    whose centre falls in it: every frame the closure covers for at least ``cover`` of its
+    time, and a closure that covers no frame that much takes the frame holding its middle.
+    (n,) frame indices, ascending, possibly repeated."""
+    edges = np.diff(np.concatenate([[0], is_closed.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    if not len(starts) or not n_frames:
+        return np.zeros(0, np.int64)
+    t0, t1 = starts * (hop_ms / 1000.0) * fps, ends * (hop_ms / 1000.0) * fps      # in frames
+    k0 = np.floor(t0).astype(np.int64)
+    k1 = np.maximum(np.ceil(t1).astype(np.int64) - 1, k0)                        # last frame touched
+    span = k1 - k0 + 1
+    run = np.repeat(np.arange(len(k0)), span)
+    k = k0[run] + np.arange(len(run)) - np.repeat(np.cumsum(span) - span, span)
+    overlap = np.minimum(t1[run], k + 1) - np.maximum(t0[run], k)
+    shown = overlap >= cover - 1e-9
+    # A closure shorter than that (a hop or so) still shows, on the frame holding its middle.
+    none = np.ones(len(k0), bool)
+    none[run[shown]] = False
+    out = np.concatenate([k[shown], np.floor((t0[none] + t1[none]) / 2.0).astype(np.int64)])
+    return out[(out >= 0) & (out < n_frames)]
+
+
+def _aligned_frames(ls: LipSync, plain: Track, probs: np.ndarray, silent: np.ndarray, joint: np.ndarray,
+                    cover: float | None = None) -> np.ndarray:
     """Per-hop joint classes (-1: decide as the plain model) -> the track's frame labels."""
+    cover = CLOSURE_COVER if cover is None else cover
     to_set = joint_to_set_matrix(ls.mouth_set)
     names = MOUTH_SETS[ls.mouth_set]
     closed = names.index(CLOSED[ls.mouth_set])
@@ -120,18 +183,7 @@ def _aligned_frames(ls: LipSync, plain: Track, probs: np.ndarray, silent: np.nda
     k = np.arange(n_frames)
     fh = np.minimum(ls._hop_of(k).astype(np.int64), n_hops - 1)
     labels = hop_labels[fh]
-    # A closure shorter than a frame may hold no frame centre: it takes the frame it overlaps most.
-    is_c = hop_labels == closed
-    edges = np.diff(np.concatenate([[0], is_c.astype(np.int8), [0]]))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    if len(starts):
-        first_frame = np.searchsorted(fh, starts)          # first frame showing a hop >= start
-        missed = (first_frame >= n_frames) | (fh[np.minimum(first_frame, n_frames - 1)] >= ends)
-        if missed.any():
-            hop_s = ls.features_cfg.hop_ms / 1000.0
-            mid = (starts[missed] + ends[missed]) / 2.0 * hop_s
-            kk = np.clip(np.floor(mid * ls.fps).astype(np.int64), 0, n_frames - 1)
-            labels[kk] = closed
+    labels[closure_frames(hop_labels == closed, ls.features_cfg.hop_ms, ls.fps, n_frames, cover)] = closed
     hold = MinimumHold(ls.timeline, ls.fps)
     return hold.push(labels, labels == closed)
 
@@ -160,8 +212,30 @@ def track_file_with_text(path: str | Path, text: str, fps: int = 24, mouth_set: 
         if warn:
             warnings.warn(TranscriptMismatch(msg), stacklevel=2)
         return TextResult(plain, False, al, len(words), msg)
-    joint = joint_labels(al, script, probs, ls.features_cfg.hop_ms)
+    joint = stop_closure_phase(joint_labels(al, script, probs, ls.features_cfg.hop_ms), al, script,
+                               ls.features_cfg.hop_ms)
     viseme = _aligned_frames(ls, plain, probs, silent, joint)
     track = Track(plain.fps, plain.mouth_set, plain.duration_ms, viseme, plain.probabilities, plain.intensity,
                   plain.lookahead_ms, plain.model_name, plain.sound_file)
     return TextResult(track, True, al, len(words))
+
+
+def align_file(path: str | Path, text: str, model=None, params: AlignParams = AlignParams()) -> np.ndarray | None:
+    """Per-hop (10 ms) joint classes of an audio file read from its transcript: the script's
+    visemes aligned to the model's probabilities, as :func:`track_file_with_text` aligns them
+    (what ``live2d-sync adapt`` trains on). Hop ``i`` is the features' hop ``i`` of the file at
+    the model's sample rate; -1 where the script decides nothing (garbage: words not in the
+    script, noise). None when the transcript has no words or does not fit the audio (the
+    :data:`MISMATCH_MARGIN` test)."""
+    rate, blocks = iter_file_blocks(path)
+    ls = _Recording(rate, 24, "canonical", model, TimelineConfig())
+    _track(ls, FrameBlock.concat(_offline_blocks(ls, checked_blocks(path, blocks, ls, False))), str(path))
+    probs, silent = _hop_probs(ls)
+    words = pronounce(text)
+    if not words:
+        return None
+    script = build_script(words)
+    al = viterbi(emissions(probs, silent, params), script, params)
+    if al.mean_margin < MISMATCH_MARGIN:
+        return None
+    return joint_labels(al, script, probs, ls.features_cfg.hop_ms)

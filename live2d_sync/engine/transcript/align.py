@@ -6,25 +6,35 @@ the last, an optional silence state (rest; breath and pauses) and an optional ga
 free state that emits the model's best class at a per-hop penalty: words the speaker adds,
 noise, a cough). Per hop a state may stay, advance one state, or jump over optional states
 (silence, garbage) to the next word; a gap may also jump over a whole word at a penalty (a
-word the speaker left out). The emission of a phone state is the log of the model's per-hop
-probability of its joint class (AH, whose mouth depends on its stress and length, the sum of
-its two classes); of silence, that of the rest class, and certain (log 1) on hops the
-pipeline measured as silent.
+word the speaker left out). A closure (M, B, P) is a run of states that cannot be stayed in
+but for the last, so it lasts at least CLOSURE_MIN_HOPS hops. The emission of a phone state is
+the log of the model's per-hop probability of its joint class (AH, whose mouth depends on its
+stress and length, the sum of its two classes); of silence, that of the rest class, and
+certain (log 1) on hops the pipeline measured as silent.
 
 The search runs over the whole file with a band of states that follows the best state, so the
 work is (hops x band), numpy over the band per hop: a file of an hour has a few hundred
-thousand hops, and the script of a few seconds of speech fits the band many times over.
+thousand hops, and the script of a few seconds of speech fits the band many times over. The
+band moves per chunk of hops; within a chunk a hop costs four numpy calls over the band (numpy
+call overhead, not arithmetic, is what a hop costs), and the chunk's backpointers are read from
+its kept candidates in a few calls.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 from ..visemes import JOINT, N_JOINT, split_phone, SILENCE, phone_joint
 
 _AH_C = JOINT.index(("Ah", "C"))
 _UH_C = JOINT.index(("Uh", "C"))
+_CLOSED = JOINT.index(("M", "A"))
+# A closure of the script lasts at least this many hops (50 ms at the model's 10 ms hop): a
+# lip closure takes that long, and without it the path may give a closure a hop or two, between
+# neighbours that the model hears better. Picked on synthetic speech (docs/transcript.md).
+CLOSURE_MIN_HOPS = 5
 COL_AH = N_JOINT            # emission columns after the joint classes
 COL_SIL = N_JOINT + 1
 COL_GARBAGE = N_JOINT + 2
@@ -33,6 +43,8 @@ N_COLS = N_JOINT + 4
 
 PHONE, SIL, GARBAGE = 0, 1, 2
 NEG = -np.inf
+# Backpointer weights of the candidate rows (3, 2, 1, 0 states back; word skip): see viterbi.
+_BP_WEIGHT = np.array([2, 3, 4, 5, 1], np.uint8)[None, :, None]
 
 
 @dataclass(frozen=True)
@@ -46,7 +58,7 @@ class AlignParams:
     silence_enter: float = 1.0        # entering an optional pause between words
     word_skip: float = 12.0           # leaving a script word out
     band: int = 384                   # states searched per hop (about 70 words)
-    recentre_hops: int = 4            # how often the band moves to follow the best state
+    recentre_hops: int = 32           # how often the band moves to follow the best state (hops)
 
 
 @dataclass
@@ -59,20 +71,22 @@ class Script:
     word: np.ndarray                  # (S,) word index (1-based for phones; gaps k after word k)
     stress: np.ndarray                # (S,) AH's stress digit (-1: none), for its mouth
     phone: list[str] = field(default_factory=list)   # (S,) phone label ("" for gaps)
+    stay: "np.ndarray | None" = None  # (S,) whether a hop may stay in the state (None: every state)
 
     @property
     def n_states(self) -> int:
         return len(self.kind)
 
 
-def build_script(words: list[tuple[str, tuple[str, ...]]]) -> Script:
+def build_script(words: list[tuple[str, tuple[str, ...]]], closure_hops: int = CLOSURE_MIN_HOPS) -> Script:
     """[(word, phones)] -> the state chain: gap, word 1, gap, ..., word N, gap (each gap a
-    silence then a garbage state)."""
-    kind, col, widx, stress, phone, names = [], [], [], [], [], []
+    silence then a garbage state). A closure (M, B, P) is ``closure_hops`` states in a row of
+    which only the last may be stayed in: it lasts at least that many hops."""
+    kind, col, widx, stress, phone, names, stay = [], [], [], [], [], [], []
 
     def gap(k):
         kind.extend([SIL, GARBAGE]); col.extend([COL_SIL, COL_GARBAGE]); widx.extend([k, k])
-        stress.extend([-1, -1]); phone.extend(["", ""])
+        stress.extend([-1, -1]); phone.extend(["", ""]); stay.extend([True, True])
 
     gap(0)
     for k, (w, phones) in enumerate(words, start=1):
@@ -89,12 +103,13 @@ def build_script(words: list[tuple[str, tuple[str, ...]]]) -> Script:
                 except ValueError:      # a symbol outside the tables: let the model decide
                     continue
             for c in cols:
-                kind.append(PHONE); col.append(c); widx.append(k)
-                stress.append(st if (base == "AH" and st is not None) else (1 if base == "AH" else -1))
-                phone.append(base)
+                n = max(1, closure_hops) if c == _CLOSED else 1
+                kind.extend([PHONE] * n); col.extend([c] * n); widx.extend([k] * n)
+                stress.extend([st if (base == "AH" and st is not None) else (1 if base == "AH" else -1)] * n)
+                phone.extend([base] * n); stay.extend([False] * (n - 1) + [True])
         gap(k)
     return Script(names, np.array(kind, np.int8), np.array(col, np.int64), np.array(widx, np.int64),
-                  np.array(stress, np.int64), phone)
+                  np.array(stress, np.int64), phone, np.array(stay, bool))
 
 
 def emissions(probs: np.ndarray, silent: np.ndarray, params: AlignParams) -> np.ndarray:
@@ -135,15 +150,20 @@ def viterbi(E: np.ndarray, script: Script, params: AlignParams = AlignParams()) 
     pen_in = np.where(kind == GARBAGE, -params.garbage_enter, np.where(kind == SIL, -params.silence_enter, 0.0))
     pen_in[S:] = NEG
     n = len(kind)
-    A1 = pen_in.astype(np.float32)
-    A2 = np.full(n, NEG, np.float32)
-    A2[2:] = np.where(opt[1:-1], pen_in[2:], NEG)
-    A3 = np.full(n, NEG, np.float32)
-    A3[3:] = np.where(opt[2:-1] & opt[1:-2], pen_in[3:], NEG)
     # A gap's silence can be reached from the garbage state of the gap before (word left out).
     wprev = np.full(n, -1, np.int64)
     sil_idx = np.flatnonzero(script.kind == SIL)
     wprev[sil_idx[1:]] = sil_idx[:-1] + 1
+    # Transition weights into each state, one row per predecessor: 3, 2, 1 and 0 states back
+    # (skips over optional states; advance; stay), then the gap before (word left out).
+    A = np.full((5, n), NEG, np.float32)
+    A[0, 3:] = np.where(opt[2:-1] & opt[1:-2], pen_in[3:], NEG)
+    A[1, 2:] = np.where(opt[1:-1], pen_in[2:], NEG)
+    A[2] = pen_in
+    A[3] = 0.0
+    if script.stay is not None:
+        A[3, :S][~script.stay] = NEG
+    A[4] = np.where(wprev >= 0, -params.word_skip, NEG)
     # Ends: the last gap and the last phone free; elsewhere each word still ahead costs a skip.
     n_words = len(script.words)
     remaining = n_words - script.word + (script.kind == PHONE)
@@ -151,52 +171,70 @@ def viterbi(E: np.ndarray, script: Script, params: AlignParams = AlignParams()) 
     end_pen = np.full(n, NEG)
     end_pen[:S] = -params.word_skip * remaining
 
+    K = max(1, params.recentre_hops)
     bp = np.empty((T, W), np.int8)
     origin = np.zeros(T, np.int64)
     # float32: half the memory traffic per hop; a path's score stays far inside its precision
-    # relative to the differences that decide it (the search re-bases delta to its maximum).
+    # relative to the differences that decide it (the search re-bases to the maximum per chunk).
     E32 = E.astype(np.float32)
-    C = np.full((5, W), NEG, np.float32)
-    delta = np.full(W, NEG, np.float32)
+    # The band is fixed for a chunk of K hops. D[j]: its scores after hop t0 + j - 1, with three
+    # unreachable slots in front (so the predecessors 3..0 back are one strided view of the row)
+    # and one behind (the source of a word skip that has none). Views are made once, so a hop
+    # costs four numpy calls: the four near predecessors, the word skip, their maximum, the
+    # emission. The choices (backpointers) are read per chunk from the kept candidates.
+    D = np.full((K + 1, W + 4), NEG, np.float32)
+    rows = [D[j] for j in range(K + 1)]
+    near = [as_strided(D[j], shape=(4, W), strides=(D.itemsize, D.itemsize)) for j in range(K + 1)]
+    scores = [D[j, 3:3 + W] for j in range(K + 1)]
+    C = np.empty((K, 5, W), np.float32)                  # each hop's candidates, rows as A's
+    M = np.empty((K, W), np.float32)                     # each hop's best candidate (before the emission)
+    Ech = np.empty((K, W), np.float32)
+    EQ = np.empty((K, 5, W), bool)
+    WQ = np.empty((K, 5, W), np.uint8)
+    hop = [(near[j], rows[j], C[j], C[j, :4], C[j, 4], M[j], Ech[j], scores[j + 1]) for j in range(K)]
     first = min(3, S)
-    delta[:first] = E[0, col[:first]] + np.where(np.arange(first) > 0, pen_in[:first], 0.0)
+    D[0, 3:3 + first] = E[0, col[:first]] + np.where(np.arange(first) > 0, pen_in[:first], 0.0)
     bp[0] = 0
-    ebuf = np.empty(W, np.float32)
-    wbuf = np.empty(W, np.float32)
     base = 0.0
     o = 0
 
     def window(o):
-        wp = wprev[o:o + W]
-        loc = wp - o
-        ok = (wp >= 0) & (loc >= 0)
-        return (A1[o + 1:o + W], A2[o + 2:o + W], A3[o + 3:o + W], np.where(ok, loc, 0),
-                np.where(ok, -params.word_skip, NEG).astype(np.float32), col[o:o + W])
+        src = wprev[o:o + W] - o + 3
+        src[src < 3] = W + 3
+        return src, A[:4, o:o + W], A[4, o:o + W], col[o:o + W]
 
-    a1, a2, a3, wloc, a4, colw = window(o)
-    for t in range(1, T):
-        C[0] = delta
-        np.add(delta[:-1], a1, out=C[1, 1:])
-        np.add(delta[:-2], a2, out=C[2, 2:])
-        np.add(delta[:-3], a3, out=C[3, 3:])
-        np.take(delta, wloc, out=wbuf)
-        np.add(wbuf, a4, out=C[4])
-        np.argmax(C, axis=0, out=bp[t])
-        np.max(C, axis=0, out=delta)
-        np.take(E32[t], colw, out=ebuf)
-        delta += ebuf
-        origin[t] = o
-        if t % params.recentre_hops == 0:
-            m = int(delta.argmax())
-            top = float(delta[m])
-            base += top
-            delta -= top
-            shift = min(m - W // 3, S - W - o) if S > W else 0
-            if shift > 0:
-                delta[:-shift] = delta[shift:].copy()
-                delta[-shift:] = NEG
-                o += shift
-                a1, a2, a3, wloc, a4, colw = window(o)
+    wsrc, a_near, a_skip, colw = window(o)
+    t0 = 1
+    while t0 < T:
+        k = min(K, T - t0)
+        np.take(E32[t0:t0 + k], colw, axis=1, out=Ech[:k])
+        for j in range(k):
+            near_j, row_j, Cj, Cnear, Cskip, Mj, Ej, out_j = hop[j]
+            np.add(near_j, a_near, out=Cnear)
+            np.add(row_j[wsrc], a_skip, out=Cskip)
+            np.maximum.reduce(Cj, axis=0, out=Mj)
+            np.add(Mj, Ej, out=out_j)
+        # Backpointer: the nearest predecessor that gave the maximum (stay, then advance, ...,
+        # then the word skip: np.argmax's order over 0..4 back). Rows weigh 5 - (states back),
+        # the word skip 1; 5 - the largest weight among the candidates equal to the maximum.
+        np.equal(C[:k], M[:k, None, :], out=EQ[:k])
+        np.multiply(EQ[:k], _BP_WEIGHT, out=WQ[:k])
+        np.subtract(5, np.maximum.reduce(WQ[:k], axis=1), out=bp[t0:t0 + k], casting="unsafe")
+        origin[t0:t0 + k] = o
+        t0 += k
+        last = scores[k]
+        m = int(last.argmax())
+        top = float(last[m])
+        base += top
+        last -= top
+        shift = min(m - W // 3, S - W - o) if S > W else 0
+        if shift > 0:
+            last[:-shift] = last[shift:].copy()
+            last[-shift:] = NEG
+            o += shift
+            wsrc, a_near, a_skip, colw = window(o)
+        scores[0][:] = last
+    delta = scores[0]
     total = delta + end_pen[o:o + W]
     s_loc = int(total.argmax())
     score = float(total[s_loc]) + base
