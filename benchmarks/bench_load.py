@@ -2,12 +2,16 @@
 
     python benchmarks/bench_load.py                       # N = 25, 50, 100, ... until one fails
     python benchmarks/bench_load.py --n 100,200 --seconds 20 --all
+    python benchmarks/bench_load.py --n 40,100,150 --all --json out.json   # rows as JSON too
 
 For each N a fresh server process is started; every publisher streams real speech in 20 ms
 messages (start times spread over one message period, as independent streamers would be) and
 a watcher of its room records when each viseme event arrives. Latency is (watcher arrival) -
 (send time of the message holding the frame's t_ms). A run passes when p95 <= 150 ms and every
-watcher got every frame. Server memory is its peak RSS during the run.
+watcher got every frame. Server memory is its peak RSS during the run. Server CPU is the
+server process's (and its engine child's) user + system time over the run; "CPU ms per
+stream-second" divides it by the streams' audio (N x seconds), so it is the cost of one live
+stream with its watcher. The client runs in this process, the server in another.
 """
 from __future__ import annotations
 
@@ -182,6 +186,7 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-ms", type=float, default=20.0)
     ap.add_argument("--all", action="store_true", help="go on after a failing N")
     ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")
+    ap.add_argument("--json", default=None, metavar="PATH", help="also write the rows (and the machine's load) as JSON")
     ap.add_argument("--redis", default=None, metavar="URL",
                     help="two replicas sharing rooms through this Redis: publishers on one, watchers on the "
                          "other (latency is then across replicas; RSS and CPU are both replicas')")
@@ -197,10 +202,10 @@ def main(argv=None) -> int:
     if args.redis:
         print(f"two replicas sharing rooms through {args.redis}: publishers on one, watchers on the other")
     print()
-    print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU | client CPU "
-          "| streams/round | audio/push ms | pass |")
-    print("|-----|--------|--------|--------|-------------|--------|---------------|------------|------------|"
-          "---------------|---------------|------|")
+    print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU "
+          "| server CPU ms per stream-second | client CPU | streams/round | audio/push ms | pass |")
+    print("|-----|--------|--------|--------|-------------|--------|---------------|------------|"
+          "---------------------------------|------------|---------------|---------------|------|")
     best = None
     for n in ns:
         extra = ["--engine", args.engine] if args.engine else []
@@ -213,25 +218,34 @@ def main(argv=None) -> int:
                 w0 = time.perf_counter()
                 r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms,
                                          lambda: sum(s.rss_bytes() or 0 for s in both), watch_url=other.ws_url))
-                r["server_cpu"] = (sum(s.cpu_s() + s.children_cpu_s() for s in both) - cpu0) / (time.perf_counter() - w0)
+                r["server_cpu_s"] = sum(s.cpu_s() + s.children_cpu_s() for s in both) - cpu0
+                r["server_cpu"] = r["server_cpu_s"] / (time.perf_counter() - w0)
                 r["rss_mb"] = max(r["rss_mb"], 0) + sum(s.children_rss_bytes() or 0 for s in both) / 2 ** 20
         else:
             with ServerProcess(*common) as srv:
                 cpu0, w0 = srv.cpu_s() + srv.children_cpu_s(), time.perf_counter()
                 r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
-                r["server_cpu"] = (srv.cpu_s() + srv.children_cpu_s() - cpu0) / (time.perf_counter() - w0)
+                r["server_cpu_s"] = srv.cpu_s() + srv.children_cpu_s() - cpu0
+                r["server_cpu"] = r["server_cpu_s"] / (time.perf_counter() - w0)
                 r["rss_mb"] = max(r["rss_mb"], 0) + (srv.children_rss_bytes() or 0) / 2 ** 20
         ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0
+        r["server_ms_per_stream_s"] = 1000.0 * r["server_cpu_s"] / (n * args.seconds)
+        r["ok"] = ok
+        r["loadavg"] = os.getloadavg()
         rows.append(r)
         print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "
               f"{r['errors']:6d} | {r['rss_mb']:13.0f} | {100 * r['server_cpu']:9.0f}% | "
-              f"{100 * r['client_cpu']:9.0f}% | {r['engine']['round_size_mean']:13} | "
+              f"{r['server_ms_per_stream_s']:31.2f} | {100 * r['client_cpu']:9.0f}% | {r['engine']['round_size_mean']:13} | "
               f"{r['engine']['push_audio_ms_p50']:13} | {'yes' if ok else 'NO':>4} |", flush=True)
         if ok:
             best = r
         elif not args.all:
             break
     print()
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"engine": args.engine or "default", "seconds": args.seconds, "rate": args.rate,
+                       "cores": os.cpu_count(), "rows": rows}, f, indent=1)
     if best:
         print(f"largest passing N: {best['n']} (p95 {best['p95']:.0f} ms, server RSS {best['rss_mb']:.0f} MB)")
     else:

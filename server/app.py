@@ -27,7 +27,7 @@ from .engine import EngineWorker
 from .protocol import (
     CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, SUPPORTED_FPS, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
-    validate_character, validate_room, viseme_message,
+    validate_character, validate_room,
 )
 from .stage import CharacterArt, Stage, Viewer
 
@@ -64,6 +64,23 @@ class ServerConfig:
     # redis://HOST:PORT/N: share rooms with the other replicas using the same Redis
     # (server.sharing); None: rooms are this process's own.
     redis_url: str | None = None
+    # The model every stream and export uses (an ONNX file; None: the shipped one), and the
+    # other models a publisher may name in its hello ({"model": NAME}; serve --extra-model,
+    # --model-dir). Adapted models (live2d-sync adapt) are ordinary model files.
+    model: str | None = None
+    models: dict[str, str] = field(default_factory=dict)
+    # Where POST /v1/recordings writes the mic page's prompt readings (serve --recordings);
+    # None: refused.
+    recordings_dir: str | None = None
+
+    def model_path(self, name: str | None) -> str | None:
+        """The file of a hello's model name (None: the default model)."""
+        if name is None:
+            return self.model
+        if name not in self.models:
+            raise ProtocolError("unknown_model", f"model {name!r} is not available (available: "
+                                f"{', '.join(sorted(self.models)) or 'only the default'})")
+        return self.models[name]
 
     def check(self) -> None:
         """Refuse an unsafe configuration before binding anything."""
@@ -194,6 +211,19 @@ async def _prepare(request: web.Request) -> web.WebSocketResponse:
     await ws.prepare(request)
     srv.sockets.add(ws)
     return ws
+
+
+def _writable(ws: web.WebSocketResponse):
+    """The socket's transport when frames may be written to it as they are: an open,
+    uncompressed server websocket whose peer keeps up (no back-pressure); else None, and the
+    caller queues for aiohttp's own sender."""
+    w = getattr(ws, "_writer", None)
+    if w is None or ws.closed or w.compress or w.use_mask or getattr(w, "_closing", True):
+        return None
+    t = w.transport
+    if t is None or t.is_closing() or w.protocol.writing_paused:
+        return None
+    return t
 
 
 async def _fail(ws: web.WebSocketResponse, err: ProtocolError) -> None:
@@ -357,7 +387,8 @@ class _Publisher:
 
     async def _start(self, hello: Hello) -> None:
         try:
-            stream = await self.srv.worker.new_stream(hello.sample_rate, hello.fps, hello.mouth_set)
+            stream = await self.srv.worker.new_stream(hello.sample_rate, hello.fps, hello.mouth_set,
+                                                      self.srv.config.model_path(hello.model))
         except ValueError as e:
             code = {"rate": "unsupported_rate", "fps": "unsupported_fps", "mouth": "unsupported_mouth_set"}
             which = next((c for k, c in code.items() if k in str(e).lower()), "bad_hello")
@@ -390,17 +421,44 @@ class _Publisher:
         if self.job.pending_samples > self.hello.sample_rate * self.MAX_QUEUED_MS / 1000:
             await self.job.drained.wait()
 
+    def _events(self, start: int, names: list[str]) -> list[dict[str, Any]]:
+        fps = self.hello.fps
+        return [{"type": "viseme", "frame": start + i, "t_ms": (start + i + 0.5) * 1000.0 / fps, "viseme": v}
+                for i, v in enumerate(names)]
+
     def _on_frames(self, frames) -> None:
-        # On the event loop, in stream order, right after the engine round that made them.
+        # On the event loop, in stream order, right after the engine round that made them:
+        # (first frame, event texts, mouths, the texts as websocket frames), encoded once for
+        # the publisher and every watcher.
         if isinstance(frames, BaseException):
             log.error("engine failed on a stream: %r", frames)
             self._fail_soon(ProtocolError("internal_error", f"the engine failed on this stream: "
                                           f"{type(frames).__name__}: {frames}"))
             return
-        for f in frames:
-            self._emit(viseme_message(f))
-        self.frames += len(frames)
-        self.srv.counters["frames"] += len(frames)
+        start, texts, names, blob = frames
+        room = self.room
+        events = None
+        if room.subscribers:
+            room.broadcast_many(texts, blob, lambda: events or self._events(start, names))
+        if self.shared:
+            events = self._events(start, names)
+            for text, ev in zip(texts, events):
+                self.srv.sharing.published(room, text, ev)
+        self.frames += len(texts)
+        self.srv.counters["frames"] += len(texts)
+        if self.failed is not None:
+            return
+        if not self.out:
+            t = _writable(self.ws)
+            if t is not None:
+                t.write(blob)
+                return
+        if len(self.out) + len(texts) > self.MAX_UNSENT:
+            self._fail_soon(ProtocolError("too_large", f"{self.MAX_UNSENT} events are waiting to be read: "
+                                          "the client must read what the server sends"))
+            return
+        self.out.extend(texts)
+        self.out_wake.set()
 
     async def _end(self) -> None:
         await self.srv.worker.flush(self.job)
@@ -437,15 +495,30 @@ class _Watcher:
         self.ws = ws
         self.queue = EventQueue(maxlen)
         self.wake = asyncio.Event()
+        # Events are written straight to the socket while nothing waits before them: only
+        # once run() has begun (after "watching"), and not while it sends what was queued.
+        self.direct = False
 
     def deliver(self, text: str, event: dict[str, Any]) -> None:
         self.queue.put(text)
         self.wake.set()
 
+    def deliver_many(self, texts: list[str], frames: bytes) -> None:
+        if self.direct and not self.queue.items and not self.queue.dropped:
+            t = _writable(self.ws)
+            if t is not None:
+                t.write(frames)
+                return
+        for text in texts:
+            self.queue.put(text)
+        self.wake.set()
+
     async def run(self) -> None:
         while True:
+            self.direct = True
             await self.wake.wait()
             self.wake.clear()
+            self.direct = False
             for text in self.queue.take():
                 await self.ws.send_str(text)
 
@@ -596,6 +669,7 @@ async def handle_info(request: web.Request) -> web.Response:
         "protocol": PROTOCOL_VERSION, "version": __version__, "fps": 24, "mouth_set": "canonical",
         "mouth_sets": list(MOUTH_SETS), "formats": list(FORMATS), "export_formats": list(EXPORT_TYPES),
         "lookahead_ms": srv.lookahead_ms, "characters": srv.list_characters(), "default_character": default,
+        "models": sorted(srv.config.models), "recordings": srv.config.recordings_dir is not None,
         "limits": {"min_sample_rate": lim.min_sample_rate, "max_sample_rate": lim.max_sample_rate,
                    "max_channels": lim.max_channels, "max_message_bytes": lim.max_message_bytes,
                    "max_hello_bytes": lim.max_hello_bytes, "max_upload_bytes": lim.max_upload_bytes},
@@ -686,7 +760,7 @@ async def _read_upload(request: web.Request, limit: int) -> tuple[bytes, str]:
     return bytes(data), _suffix(request.query.get("name"))
 
 
-def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str):
+def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str, model: str | None = None):
     """The same track ``live2d-sync export`` gives for the file: the upload goes through the
     same file reader at its own rate."""
     import tempfile
@@ -698,18 +772,18 @@ def _track_upload(data: bytes, fps: float, mouth_set: str, suffix: str):
         tmp.write(data)
         tmp.flush()
         try:
-            track = track_file(tmp.name, fps=fps_arg, mouth_set=mouth_set)
+            track = track_file(tmp.name, fps=fps_arg, mouth_set=mouth_set, model=model)
             track.sound_file = ""  # the temporary name means nothing to the client
             return track
         except AudioError as e:
             raise AudioError(str(e).replace(tmp.name, "upload")) from None
 
 
-def _export(data: bytes, fmt: str, fps: float, mouth_set: str, suffix: str) -> str:
+def _export(data: bytes, fmt: str, fps: float, mouth_set: str, suffix: str, model: str | None = None) -> str:
     from live2d_sync.engine.audio import AudioError
     from live2d_sync.engine.formats import format_track
     try:
-        track = _track_upload(data, fps, mouth_set, suffix)
+        track = _track_upload(data, fps, mouth_set, suffix, model)
     except AudioError as e:
         raise ProtocolError("bad_audio", str(e)) from None  # "upload: <what is wrong>"
     except ValueError as e:  # the engine refused fps or mouth set
@@ -728,10 +802,48 @@ async def handle_export(request: web.Request) -> web.Response:
         # One export at a time, on its own thread: a long file must not hold up live streams'
         # engine rounds.
         async with srv.export_lock:
-            text = await loop.run_in_executor(srv.export_executor, _export, data, fmt, fps, ms, suffix)
+            text = await loop.run_in_executor(srv.export_executor, _export, data, fmt, fps, ms, suffix,
+                                              srv.config.model_path(request.query.get("model")))
     except ProtocolError as e:
         return _json_error(e)
     return web.Response(text=text, content_type=EXPORT_TYPES[fmt])
+
+
+_RECORDING_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+async def handle_recording(request: web.Request) -> web.Response:
+    """``POST /v1/recordings?name=NAME&text=...``, body a WAV file: the mic page's prompt
+    reading, written as ``NAME.wav`` and ``NAME.txt`` into ``serve --recordings DIR`` (the
+    folder ``live2d-sync adapt`` reads). Refused (403) without --recordings."""
+    srv = request.app[SERVER]
+    try:
+        folder = srv.config.recordings_dir
+        if folder is None:
+            raise ProtocolError("recordings_off", "this server saves no recordings: start it with --recordings DIR")
+        name, text = request.query.get("name", ""), request.query.get("text", "").strip()
+        if not _RECORDING_NAME.match(name):
+            raise ProtocolError("bad_name", "name must be 1-64 characters of A-Z a-z 0-9 _ -")
+        if not text or len(text) > 2000:
+            raise ProtocolError("bad_message", "text (the sentence read, 1-2000 characters) is required")
+        data, _ = await _read_upload(request, srv.limits.max_upload_bytes)
+        if len(data) < 44 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
+            raise ProtocolError("bad_audio", "the body must be a WAV file")
+        d = Path(folder)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / f"{name}.wav").write_bytes(data)
+        (d / f"{name}.txt").write_text(text + "\n", encoding="utf-8")
+    except ProtocolError as e:
+        return _json_error(e)
+    return web.json_response({"saved": name, "bytes": len(data)})
+
+
+async def handle_prompts(request: web.Request) -> web.Response:
+    """The sentences of the mic page's record-prompts mode: ``{"prompts": [[id, text], ...]}``."""
+    import live2d_sync
+    path = Path(live2d_sync.__file__).parent / "training" / "prompts.txt"
+    rows = [line.split("\t", 1) for line in path.read_text(encoding="utf-8").splitlines() if "\t" in line]
+    return web.json_response({"prompts": rows})
 
 
 # --- app ---------------------------------------------------------------------------------------
@@ -751,6 +863,8 @@ def make_app(config: ServerConfig | None = None) -> web.Application:
     app.router.add_get("/v1/stats", handle_stats)
     app.router.add_get("/v1/characters/{name}", handle_character)
     app.router.add_post("/v1/export", handle_export)
+    app.router.add_post("/v1/recordings", handle_recording)
+    app.router.add_get("/v1/prompts", handle_prompts)
     app.router.add_get("/v1/stream", handle_stream)
     app.router.add_get("/v1/watch", handle_watch)
     app.router.add_get("/v1/obs", handle_obs)
@@ -764,9 +878,12 @@ async def _on_startup(app: web.Application) -> None:
     srv = app[SERVER]
     srv.worker.start()
     if srv.config.preload:
-        probe = await srv.worker.new_stream(48000, 24, "canonical")
+        probe = await srv.worker.new_stream(48000, 24, "canonical", srv.config.model)
         srv.lookahead_ms = float(probe.lookahead_ms)
         srv.worker.close_job(srv.worker.job(probe, lambda frames: None, 48000))
+        for path in srv.config.models.values():   # named models load now too, not on a first hello
+            extra = await srv.worker.new_stream(48000, 24, "canonical", path)
+            srv.worker.close_job(srv.worker.job(extra, lambda frames: None, 48000))
         try:
             await srv.art(srv.default_character())
         except Exception as e:  # the visemes still stream; only OBS frames need the art

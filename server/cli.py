@@ -33,13 +33,26 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-watchers", type=int, default=None, help="watchers and OBS viewers per room")
     p.add_argument("--max-speed", type=float, default=None, metavar="X",
                    help="how many times real time a publisher may stream after a 5 s burst (default 8)")
+    # The default is the mode that carried the most streams in benchmarks/bench_load.py
+    # (2026-12-21, 2 shared cores: thread 40 at p95 142 ms, process 30; docs/performance.md, Load).
     p.add_argument("--engine", choices=["thread", "process"], default="thread",
-                   help="run the engine in a thread of the server or in a child process (default %(default)s)")
+                   help="run the engine in a thread of the server (default, it carries the most streams and "
+                        "uses 60 MB less) or in a child process")
     p.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default="asyncio",
                    help="event loop: asyncio's, uvloop (pip install uvloop), or auto (uvloop when installed)")
     p.add_argument("--redis", default=None, metavar="URL",
                    help="share rooms with other replicas through this Redis (redis://HOST:PORT/N): publish "
                         "to one, watch from any (see docs/scaling.md)")
+    p.add_argument("--model", default=None, metavar="PATH",
+                   help="the model streams and exports use (an ONNX file, e.g. from live2d-sync adapt; "
+                        "default: the shipped one)")
+    p.add_argument("--extra-model", action="append", default=[], metavar="NAME=PATH",
+                   help="another model a publisher may ask for by NAME in its hello (repeatable)")
+    p.add_argument("--model-dir", default=None, metavar="DIR",
+                   help="every DIR/NAME.onnx as a model a publisher may ask for by NAME")
+    p.add_argument("--recordings", default=None, metavar="DIR",
+                   help="save the mic page's prompt readings here (WAV + .txt, for live2d-sync adapt); "
+                        "off by default")
     p.add_argument("-v", "--verbose", action="store_true", help="log each connection's errors")
     p.set_defaults(func=serve_command)
 
@@ -78,9 +91,15 @@ def serve_command(args: argparse.Namespace) -> int:
                  if v is not None}
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
+    try:
+        default_model, models = _models(args)
+    except ValueError as e:
+        print(f"live2d-sync serve: {e}", file=sys.stderr)
+        return 2
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
                           default_character=args.character, limits=limits, engine=args.engine,
-                          redis_url=args.redis)
+                          redis_url=args.redis, model=default_model, models=models,
+                          recordings_dir=getattr(args, "recordings", None))
     try:
         config.check()
         if args.redis:
@@ -120,6 +139,10 @@ def serve_command(args: argparse.Namespace) -> int:
         print(f"  publish:     {wsb}/v1/stream?room={args.room}{q}   (or: live2d-sync stream --room {args.room})")
         print(f"  watch:       {wsb}/v1/watch?room={args.room}{q}")
         print(f"  export:      curl --data-binary @speech.wav '{base}/v1/export?format=json{q}'")
+        if config.models:
+            print(f"  models:      {', '.join(sorted(config.models))}   (hello {{\"model\": NAME}})")
+        if config.recordings_dir:
+            print(f"  recordings:  saved into {config.recordings_dir}   (mic page, record prompts)")
         if s.sharing is not None:
             st = s.sharing.status()
             print(f"  rooms shared through {st['url']} as replica {st['replica']}"
@@ -140,6 +163,36 @@ def serve_command(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     return 0
+
+
+def _models(args) -> tuple[str | None, dict[str, str]]:
+    """(--model's file, {name: file} of --model-dir and --extra-model), each checked to load."""
+    import re
+    from pathlib import Path
+
+    named: dict[str, str] = {}
+    if getattr(args, "model_dir", None):
+        d = Path(args.model_dir)
+        if not d.is_dir():
+            raise ValueError(f"--model-dir {d}: no such folder")
+        named.update({p.stem: str(p) for p in sorted(d.glob("*.onnx"))})
+    for item in getattr(args, "extra_model", None) or []:
+        name, sep, path = item.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--extra-model takes NAME=PATH, not {item!r}")
+        named[name] = path
+    default = getattr(args, "model", None)
+    for name, path in [("--model", default)] + list(named.items()):
+        if path is None:
+            continue
+        if name != "--model" and not re.match(r"^[A-Za-z0-9_-]{1,64}$", name):
+            raise ValueError(f"model name {name!r} is invalid: use 1-64 characters of A-Z a-z 0-9 _ -")
+        try:
+            from live2d_sync.engine.model import VisemeModel
+            VisemeModel(path)
+        except Exception as e:  # a missing file, not an ONNX model, not a live2d-sync model
+            raise ValueError(f"model {name} ({path}) does not load: {e}") from None
+    return default, named
 
 
 def run_loop(coro, which: str = "asyncio"):

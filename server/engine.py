@@ -14,9 +14,11 @@ Where a round runs is a *backend*:
 - ``process``: a child process that holds every stream's engine state; a round is one message
   each way over a pipe. The event loop keeps its own core and the engine gets the other.
 
-Streams of a round are pushed together with the engine's ``push_many([(stream, samples)])``,
-which runs their LSTM steps as one batched call per time step (falling back to one ``push``
-per stream where the engine has no ``push_many``).
+Streams of a round are pushed together with the engine's ``push_many_blocks([(stream,
+samples)])``, which runs their LSTM steps as one batched call per time step (falling back to
+one ``push_block`` per stream where the engine has no ``push_many_blocks``). Each stream's new
+frames are encoded as viseme event texts where the round ran (``encode_blocks``), so the event
+loop only sends them.
 """
 from __future__ import annotations
 
@@ -34,49 +36,111 @@ import numpy as np
 BACKENDS = ("thread", "process")
 
 
-def new_stream(sample_rate: int, fps: float, mouth_set: str):
-    """A fresh engine stream (imported here so the server imports without loading the model)."""
+def new_stream(sample_rate: int, fps: float, mouth_set: str, model: str | None = None):
+    """A fresh engine stream (imported here so the server imports without loading the model).
+    ``model``: an ONNX file (None: the shipped model); each file loads once (engine.model.load_model)."""
     from live2d_sync.engine.lipsync import LipSync
     fps_arg: float | int = int(fps) if float(fps).is_integer() else fps
-    return LipSync(sample_rate=sample_rate, fps=fps_arg, mouth_set=mouth_set)
+    return LipSync(sample_rate=sample_rate, fps=fps_arg, mouth_set=mouth_set, model=model)
 
 
 def _batched_push():
     try:
         from live2d_sync.engine import lipsync
-        return getattr(lipsync, "push_many", None)
+        return getattr(lipsync, "push_many_blocks", None)
     except ImportError:
         return None
 
 
+_ENCODERS: dict[tuple, Any] = {}
+
+
+def _encoder(stream):
+    key = (stream.fps, stream.mouth_set)
+    enc = _ENCODERS.get(key)
+    if enc is None:
+        from .protocol import VisemeEncoder
+        enc = _ENCODERS[key] = VisemeEncoder(stream.fps, stream.mouth_set)
+    return enc
+
+
+def encode_blocks(stream, blocks) -> tuple[int, list[str], list[str], bytes]:
+    """A push's frame blocks -> (first frame, the viseme event texts, the mouths, the texts as
+    websocket frames), encoded where the round ran (the engine thread or process), once for all
+    of the room's recipients."""
+    return encode_round([(stream, blocks)])[0]
+
+
+def encode_round(entries: list[tuple[Any, list]]) -> list[tuple[int, list[str], list[str], bytes]]:
+    """:func:`encode_blocks` for every stream of a round, spelling all their numbers at once."""
+    from .protocol import viseme_texts_many, ws_text_frames
+    pairs, owner = [], []
+    for i, (stream, blocks) in enumerate(entries):
+        for b in blocks:
+            if len(b):
+                pairs.append((_encoder(stream), b))
+                owner.append(i)
+    out: list = [EMPTY] * len(entries)
+    if not pairs:
+        return out
+    texts_of = viseme_texts_many(pairs)
+    parts: dict[int, list] = {}
+    for i, (enc, b), texts in zip(owner, pairs, texts_of):
+        parts.setdefault(i, []).append((enc, b, texts))
+    for i, got in parts.items():
+        texts: list[str] = []
+        names: list[str] = []
+        for enc, b, t in got:
+            texts += t
+            names += [enc.names[v] for v in np.asarray(b.viseme).tolist()]
+        out[i] = (int(got[0][1].start), texts, names, ws_text_frames(texts))
+    return out
+
+
+EMPTY: tuple[int, list[str], list[str], bytes] = (0, [], [], b"")
+
+
 def run_round(work: list[tuple[Any, np.ndarray | None, bool]], batched=None) -> list[tuple[Any, BaseException | None]]:
-    """[(stream, audio or None, flush)] -> [(frames, None) or (None, error)], one per entry.
+    """[(stream, audio or None, flush)] -> [((first frame, texts, mouths), None) or (None, error)],
+    one per entry: the frames each stream's push (and flush) made, as encoded viseme events.
 
     One stream's failure is that stream's error only."""
-    results: list[tuple[Any, BaseException | None]] = [([], None)] * len(work)
+    blocks: list[list] = [[] for _ in work]
+    errors: list[BaseException | None] = [None] * len(work)
     pushes = [(i, s, x) for i, (s, x, _) in enumerate(work) if x is not None]
     if batched is not None and len(pushes) > 1:
         try:
             outs = batched([(s, x) for _, s, x in pushes])
-            for (i, _, _), frames in zip(pushes, outs):
-                results[i] = (list(frames), None)
+            for (i, _, _), b in zip(pushes, outs):
+                blocks[i].append(b)
         except Exception as e:
             # Streams may have advanced part-way, so none of them can be retried alone; audio
             # that passed the protocol's checks does not get here short of an engine bug.
             for i, _, _ in pushes:
-                results[i] = (None, e)
+                errors[i] = e
         pushes = []
     for i, s, x in pushes:
         try:
-            results[i] = (s.push(x), None)
+            blocks[i].append(s.push_block(x))
         except Exception as e:
-            results[i] = (None, e)
+            errors[i] = e
     for i, (s, _, flush) in enumerate(work):
-        if flush and results[i][1] is None:
+        if flush and errors[i] is None:
             try:
-                results[i] = (list(results[i][0]) + s.flush(), None)
+                blocks[i].append(s.flush_block())
             except Exception as e:
-                results[i] = (None, e)
+                errors[i] = e
+    ok = [i for i in range(len(work)) if errors[i] is None]
+    try:
+        encoded = encode_round([(work[i][0], blocks[i]) for i in ok])
+    except Exception as e:  # a bug in the encoder: every stream of the round learns it
+        encoded = [None] * len(ok)
+        for i in ok:
+            errors[i] = e
+    results: list[tuple[Any, BaseException | None]] = [(None, e) for e in errors]
+    for i, enc in zip(ok, encoded):
+        if errors[i] is None:
+            results[i] = (enc, None)
     return results
 
 
@@ -92,8 +156,8 @@ class ThreadBackend:
     def batched(self) -> bool:
         return self._batched is not None
 
-    def new_stream(self, sample_rate: int, fps: float, mouth_set: str):
-        return new_stream(sample_rate, fps, mouth_set)
+    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None):
+        return new_stream(sample_rate, fps, mouth_set, model)
 
     def round(self, work, drops) -> list:
         return run_round(work, self._batched)
@@ -122,9 +186,9 @@ def _child_main(conn) -> None:
             return
         kind = msg[0]
         if kind == "new":
-            _, sid, rate, fps, mouth_set = msg
+            _, sid, rate, fps, mouth_set, model = msg
             try:
-                s = new_stream(rate, fps, mouth_set)
+                s = new_stream(rate, fps, mouth_set, model)
                 streams[sid] = s
                 conn.send((float(s.lookahead_ms), None))
             except Exception as e:
@@ -182,9 +246,9 @@ class ProcessBackend:
                 self._proc = None
                 raise RuntimeError(f"the engine process died ({e}); its streams are lost") from None
 
-    def new_stream(self, sample_rate: int, fps: float, mouth_set: str) -> RemoteStream:
+    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None) -> RemoteStream:
         sid = next(self._ids)
-        lookahead, exc = self._ask(("new", sid, sample_rate, fps, mouth_set))
+        lookahead, exc = self._ask(("new", sid, sample_rate, fps, mouth_set, model))
         if exc is not None:
             raise exc
         return RemoteStream(sid, sample_rate, lookahead)
@@ -240,7 +304,17 @@ class StreamJob:
 
 
 class EngineWorker:
-    def __init__(self, backend: str = "thread", history: int = 4096):
+    # Rounds start at most every ROUND_PERIOD_MS once a round carries FULL_PACE_STREAMS streams
+    # (proportionally less for fewer, so a lone stream waits ~2 ms): the engine's cost is
+    # mostly per push, so under load each push carries this much audio at least, for a bounded
+    # wait (docs/performance.md, Load).
+    ROUND_PERIOD_MS = 40.0
+    FULL_PACE_STREAMS = 16
+
+    def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None):
+        self.round_period_s = (self.ROUND_PERIOD_MS if round_period_ms is None else round_period_ms) / 1000.0
+        self._last_start: float | None = None
+        self._last_size = 0
         if backend not in BACKENDS:
             raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
         self.backend = ProcessBackend() if backend == "process" else ThreadBackend()
@@ -283,10 +357,11 @@ class EngineWorker:
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     # --- the API the drivers use ---------------------------------------------------------------
-    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str):
-        """A new engine stream (``.lookahead_ms``, ``.sample_rate``); ValueError if refused."""
+    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None):
+        """A new engine stream (``.lookahead_ms``, ``.sample_rate``); ValueError if refused.
+        ``model``: an ONNX file (None: the shipped model)."""
         fut = self._loop.create_future()
-        self._calls.append(((sample_rate, fps, mouth_set), fut))
+        self._calls.append(((sample_rate, fps, mouth_set, model), fut))
         self._wake.set()
         return await fut
 
@@ -343,6 +418,11 @@ class EngineWorker:
         assert self._wake is not None and self._loop is not None
         while True:
             await self._wake.wait()
+            if self.round_period_s > 0 and self._last_start is not None and self._last_size:
+                wait = self._last_start + self.round_period_s * min(1.0, self._last_size / self.FULL_PACE_STREAMS) \
+                    - time.perf_counter()
+                if wait > 0.0005:
+                    await asyncio.sleep(wait)
             self._wake.clear()
             calls, self._calls = self._calls, []
             drops, self._drops = self._drops, []
@@ -366,6 +446,7 @@ class EngineWorker:
             if not work and not calls and not drops:
                 continue
             t0 = time.perf_counter()
+            self._last_start, self._last_size = t0, len(work)
             try:
                 call_results, results = await self._loop.run_in_executor(
                     self._executor, self._thread_round, calls, [(j.stream, x, f) for j, x, f in work], drops)
@@ -394,7 +475,7 @@ class EngineWorker:
                         job.flush_future.set_exception(exc)
                     job.on_frames(exc)
                     continue
-                if frames:
+                if frames[1]:
                     job.on_frames(frames)
                 if flush and job.flush_future and not job.flush_future.done():
                     job.flush_future.set_result(None)

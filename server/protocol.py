@@ -50,6 +50,10 @@ ERRORS: dict[str, tuple[int, int]] = {
     "bad_room": (CLOSE_POLICY, 400),
     "bad_character": (CLOSE_POLICY, 400),
     "unknown_character": (CLOSE_POLICY, 404),
+    "unknown_model": (CLOSE_POLICY, 404),
+    "bad_model": (CLOSE_POLICY, 400),
+    "recordings_off": (CLOSE_POLICY, 403),
+    "bad_name": (CLOSE_POLICY, 400),
     "bad_format": (CLOSE_POLICY, 400),
     "room_busy": (CLOSE_TRY_AGAIN, 409),
     "too_many_rooms": (CLOSE_TRY_AGAIN, 503),
@@ -146,6 +150,7 @@ class Hello:
     channels: int = 1
     mouth_set: str = "canonical"
     fps: float = 24.0
+    model: str | None = None       # one of the server's named models (serve --extra-model); None: its default
 
     @property
     def bytes_per_frame(self) -> int:
@@ -153,7 +158,7 @@ class Hello:
         return FORMATS[self.format] * self.channels
 
 
-_HELLO_KEYS = {"type", "sample_rate", "format", "channels", "mouth_set", "fps", "client"}
+_HELLO_KEYS = {"type", "sample_rate", "format", "channels", "mouth_set", "fps", "client", "model"}
 
 
 def _is_int(v: Any) -> bool:
@@ -225,7 +230,12 @@ def parse_hello(text: str | bytes, limits: Limits = Limits()) -> Hello:
     client = obj.get("client")
     if client is not None and not isinstance(client, str):
         raise ProtocolError("bad_hello", f"client must be a string, got {client!r}")
-    return Hello(sample_rate=rate, format=fmt, channels=ch, mouth_set=ms, fps=float(fps))
+    model = obj.get("model")
+    if model is not None and (not isinstance(model, str) or not _NAME.match(model)):
+        # Whether the server has it is the server's to say (unknown_model); this is the shape.
+        raise ProtocolError("bad_model", f"model must be a model name (1-64 characters of A-Z a-z 0-9 _ -), "
+                            f"got {repr(model)[:80]}")
+    return Hello(sample_rate=rate, format=fmt, channels=ch, mouth_set=ms, fps=float(fps), model=model)
 
 
 def parse_control(text: str | bytes, limits: Limits = Limits()) -> dict[str, Any]:
@@ -307,6 +317,7 @@ def ready_message(hello: Hello, lookahead_ms: float, visemes: Iterable[str], roo
         "fps": int(hello.fps) if float(hello.fps).is_integer() else hello.fps,
         "mouth_set": hello.mouth_set, "visemes": list(visemes),
         "lookahead_ms": float(lookahead_ms),
+        **({"model": hello.model} if hello.model else {}),
     }
 
 
@@ -319,6 +330,97 @@ def viseme_message(frame: Any) -> dict[str, Any]:
     out.update(d)
     out.setdefault("canonical", frame.canonical)
     return out
+
+
+class VisemeEncoder:
+    """Engine frame blocks -> ``viseme`` event texts, byte for byte ``dumps(viseme_message(f))``
+    of each frame, from a precomputed template and tables of spelled numbers (as the frames
+    export does), so no Frame, dict or JSON encoder is made per frame."""
+
+    def __init__(self, fps: float, mouth_set: str):
+        from live2d_sync.engine.visemes import CANONICAL
+        self.fps = fps
+        self.mouth_set = mouth_set
+        self.canonical_names = list(CANONICAL)
+        self.names = list(MOUTH_SETS[mouth_set])
+        self._names_json = [json.dumps(n) for n in self.names]
+        self._canon_json = [json.dumps(n) for n in CANONICAL]
+        # "%" in a viseme name would break the template: escape it as the frames format does.
+        self._template = ('{"type":"viseme","frame":%d,"t_ms":%r,"viseme":%s,"probabilities":{'
+                          + ",".join(json.dumps(c).replace("%", "%%") + ":%s" for c in CANONICAL)
+                          + '},"intensity":%s,"canonical":%s}')
+
+    def t_ms(self, k: int) -> float:
+        return (k + 0.5) * 1000.0 / self.fps
+
+    def texts(self, block: Any) -> list[str]:
+        """One event text per frame of ``block`` (a FrameBlock: start, viseme, probabilities,
+        intensity), in order."""
+        return viseme_texts_many([(self, block)])[0]
+
+    def _format(self, block: Any, probs: list[str], intensity: list[str]) -> list[str]:
+        n = len(block.viseme)
+        per = len(self.canonical_names)
+        viseme = np.asarray(block.viseme).tolist()
+        names = [self._names_json[v] for v in viseme]
+        if self.mouth_set == "canonical":
+            canon = names
+        else:
+            canon = [self._canon_json[c] for c in np.asarray(block.probabilities).argmax(axis=1).tolist()]
+        start, fps, template = int(block.start), self.fps, self._template
+        return [template % (start + i, (start + i + 0.5) * 1000.0 / fps, names[i],
+                            *probs[i * per:(i + 1) * per], intensity[i], canon[i])
+                for i in range(n)]
+
+    def events_of(self, start: int, names: list[str]) -> list[dict[str, Any]]:
+        """Small event dicts for in-process subscribers (stages, the bus) beside the texts."""
+        fps = self.fps
+        return [{"type": "viseme", "frame": start + i, "t_ms": (start + i + 0.5) * 1000.0 / fps, "viseme": v}
+                for i, v in enumerate(names)]
+
+
+def viseme_texts_many(pairs: list[tuple[VisemeEncoder, Any]]) -> list[list[str]]:
+    """[(encoder, frame block)] -> each block's event texts (:meth:`VisemeEncoder.texts`): the
+    numbers of every block (a round's streams) are spelled in one pass."""
+    from live2d_sync.engine.formats.frames import _spelled
+    sizes = [len(b.viseme) for _, b in pairs]
+    full = [b for (_, b), n in zip(pairs, sizes) if n]
+    if not full:
+        return [[] for _ in pairs]
+    # round(float(v), 4) and round(float(v), 3), written as repr: what viseme_message's JSON
+    # holds (a table lookup when every value is in [0, 1], else one by one).
+    probs = _spelled(np.concatenate([b.probabilities for b in full]) if len(full) > 1 else full[0].probabilities,
+                     4, True, True)
+    intensity = _spelled(np.concatenate([b.intensity for b in full]) if len(full) > 1 else full[0].intensity,
+                         3, True, True)
+    out: list[list[str]] = []
+    a = 0
+    for (enc, b), n in zip(pairs, sizes):
+        if not n:
+            out.append([])
+            continue
+        per = len(enc.canonical_names)
+        out.append(enc._format(b, probs[a * per:(a + n) * per], intensity[a:a + n]))
+        a += n
+    return out
+
+
+def ws_text_frames(texts: Iterable[str]) -> bytes:
+    """Texts as consecutive unmasked, uncompressed websocket text frames (RFC 6455 5.2), the
+    bytes a server writes for each: a server's frames are the same for every recipient, so one
+    event is framed once and written to the publisher and every watcher as it is."""
+    out = []
+    for text in texts:
+        data = text.encode("utf-8")
+        n = len(data)
+        if n < 126:
+            out.append(bytes((0x81, n)))
+        elif n < 65536:
+            out.append(bytes((0x81, 126)) + n.to_bytes(2, "big"))
+        else:
+            out.append(bytes((0x81, 127)) + n.to_bytes(8, "big"))
+        out.append(data)
+    return b"".join(out)
 
 
 def end_message(frames: int, duration_ms: float, reason: str = "end") -> dict[str, Any]:
@@ -349,6 +451,22 @@ class Room:
         self.events += 1
         for sub in tuple(self.subscribers):
             sub.deliver(text, event)
+
+    def broadcast_many(self, texts: list[str], frames: bytes, events) -> None:
+        """Several events at once: ``frames`` is ``ws_text_frames(texts)``, for subscribers
+        that write it as it is (``deliver_many``); ``events()`` makes the event dicts for the
+        others, only when there are any."""
+        self.events += len(texts)
+        evs = None
+        for sub in tuple(self.subscribers):
+            many = getattr(sub, "deliver_many", None)
+            if many is not None:
+                many(texts, frames)
+                continue
+            if evs is None:
+                evs = events()
+            for text, ev in zip(texts, evs):
+                sub.deliver(text, ev)
 
 
 class Hub:

@@ -252,3 +252,50 @@ def test_viseme_message_is_export_entry_with_t_ms():
     assert m == {"type": "viseme", "frame": 3, "t_ms": 125.0, "viseme": "Ah", "canonical": "Ah",
                  "probabilities": {"Ah": 0.9, "Neutral": 0.1}, "intensity": 0.7}
     assert json.loads(dumps(m)) == m
+
+
+@pytest.mark.parametrize("fps,mouth_set", [(24, "canonical"), (30, "rhubarb"), (12, "preston-blair"), (60, "canonical")])
+def test_encoded_viseme_events_are_byte_for_byte_the_json_of_viseme_message(fps, mouth_set):
+    """The server's templated events (VisemeEncoder, one round's blocks spelled at once) are the
+    exact text dumps(viseme_message(frame)) gives, including values a table cannot spell."""
+    from live2d_sync.engine.lipsync import FrameBlock, frames_of
+    from server.protocol import VisemeEncoder, viseme_texts_many
+    rng = np.random.default_rng(fps)
+    enc = VisemeEncoder(fps, mouth_set)
+    n_names = len(enc.names)
+    blocks = []
+    for start, n in [(0, 3), (3, 0), (3, 1), (4, 7)]:
+        p = rng.dirichlet(np.ones(12), size=n).astype(np.float32)
+        p[:, 0] = np.round(p[:, 0], 4)  # ties and exact values
+        inten = rng.random(n).astype(np.float32)
+        if n:
+            inten[0] = 0.0005  # a half-way value: rounds to even
+        blocks.append(FrameBlock(start, rng.integers(0, n_names, n), p, inten))
+    # A value out of [0, 1] (and a negative zero) sends a block the one-by-one way.
+    odd = FrameBlock(11, np.array([1, 2]), np.abs(rng.normal(size=(2, 12))).astype(np.float32),
+                     np.array([-0.0, 1.0], np.float32))
+    blocks.append(odd)
+    want = [[dumps(viseme_message(f)) for f in frames_of(b, fps, mouth_set)] for b in blocks]
+    assert viseme_texts_many([(enc, b) for b in blocks]) == want
+    assert [enc.texts(b) for b in blocks] == want
+
+
+def test_ws_text_frames_are_rfc6455_text_frames():
+    from server.protocol import ws_text_frames
+    texts = ["a", "é" * 70, "x" * 70000]
+    data = ws_text_frames(texts)
+    got, i = [], 0
+    while i < len(data):
+        assert data[i] == 0x81  # FIN, text, no mask
+        n = data[i + 1]
+        i += 2
+        if n == 126:
+            n = int.from_bytes(data[i:i + 2], "big")
+            i += 2
+        elif n == 127:
+            n = int.from_bytes(data[i:i + 8], "big")
+            i += 8
+        got.append(data[i:i + n].decode("utf-8"))
+        i += n
+    assert got == texts
+    assert ws_text_frames([]) == b""

@@ -139,6 +139,10 @@ def as_samples(samples) -> np.ndarray:
     otherwise run silently wrong: (channels, n), NaN or infinite samples, unsigned integers.
     """
     x = np.asarray(samples)
+    if x.ndim == 1 and x.dtype == np.float32:  # what the server and a live stream pass: checked only
+        if not np.isfinite(x).all():
+            raise AudioError("samples contain NaN or infinite values")
+        return x
     if x.ndim == 2 and x.shape[1] > _MAX_CHANNELS:
         raise AudioError(f"samples of shape {x.shape} look like (channels, n); pass (n,) or (n, channels)")
     if x.ndim not in (1, 2):

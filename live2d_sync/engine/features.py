@@ -267,7 +267,13 @@ class FeatureStream:
             return np.zeros((0, cfg.win))
         # A strided view, copied block by block later: a copy of minutes of overlapping windows
         # at once would be 2.5x the audio's size.
-        windows = np.lib.stride_tricks.sliding_window_view(self._buf, cfg.win)[::cfg.hop][:n_new]
+        # (sliding_window_view(buf, win)[::hop][:n_new], built directly: its checks cost more
+        # than a stream's few windows.)
+        buf = self._buf
+        assert buf.ndim == 1 and len(buf) >= (n_new - 1) * cfg.hop + cfg.win
+        windows = np.lib.stride_tricks.as_strided(buf, shape=(n_new, cfg.win),
+                                                  strides=(cfg.hop * buf.strides[0], buf.strides[0]),
+                                                  writeable=False)
         self._buf = self._buf[n_new * cfg.hop:]
         self._static_done = n_total_frames
         return windows

@@ -233,6 +233,15 @@ class LipSync:
         n = len(quiet)
         if not n:
             return []
+        if n <= 64:
+            # A live push's few hops: the same count, step by step, without a dozen array calls.
+            run, reset, out = self._quiet_run, self._reset_hops, []
+            for i, q in enumerate(quiet.tolist()):
+                if run == reset:
+                    out.append(i)
+                run = run + 1 if q else 0
+            self._quiet_run = run
+            return out
         # Index of the last loud frame before each position (the carried run counts as quiet
         # frames just before this block).
         idx = np.where(~quiet, np.arange(n), -1 - self._quiet_run)
@@ -382,6 +391,8 @@ class LipSync:
 
     def _hop_of(self, k: np.ndarray | int):
         """The hop an output frame shows: the one its centre falls in."""
+        if type(k) is int:  # the same float64 arithmetic as the array form, on one frame
+            return (k + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
         return (np.asarray(k) + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
 
     def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
