@@ -341,6 +341,29 @@ def cmd_average(args) -> int:
     return 0
 
 
+def cmd_adapt(args) -> int:
+    try:
+        from live2d_sync.training.adapt import AdaptConfig, adapt, main_progress
+    except ImportError as e:
+        return _fail(f"adapt needs the 'train' extra (torch): pip install -e '.[train]' ({e})")
+    if args.steps is not None and args.steps < 1:
+        return _fail(f"--steps must be 1 or more, not {args.steps}")
+    if not 0 <= args.own_share <= 1:
+        return _fail(f"--own-share must be between 0 and 1, not {args.own_share}")
+    if args.minutes is not None and args.minutes <= 0:
+        return _fail(f"--minutes must be above 0, not {args.minutes}")
+    synthetic = [] if args.no_synthetic else (args.synthetic or None)
+    cfg = AdaptConfig(steps=args.steps, lr=args.lr, own_share=args.own_share, l2_init=args.l2_init,
+                      batch_size=args.batch, threads=args.threads, seed=args.seed)
+    log = (lambda m: None) if args.quiet else main_progress
+    try:
+        adapt(args.dir, args.output, args.model, cfg, synthetic, args.name, log, args.minutes)
+    except (ValueError, FileNotFoundError) as e:
+        return _fail(str(e))
+    print(f"wrote {args.output}")
+    return 0
+
+
 def cmd_members(args) -> int:
     train = _train_module("splitting models")
     if train is None:
@@ -530,6 +553,29 @@ def build_parser() -> argparse.ArgumentParser:
         a.add_argument("--closed-gain", type=float, default=None,
                        help="closure factor stored with the model (the timeline's default for it)")
         a.set_defaults(func=cmd_average, combine=cmd)
+
+    ad = sub.add_parser("adapt", help="fine-tune the model to one voice from recordings with their transcripts "
+                                      "(needs the 'train' extra; docs/adapt.md)")
+    ad.add_argument("dir", help="folder of the performer's recordings: audio files with a .txt transcript beside each")
+    ad.add_argument("-o", "--output", required=True, help="ONNX model to write")
+    ad.add_argument("--model", default=None, help="the model to adapt (default: the shipped one)")
+    ad.add_argument("--name", default=None, help="name stored in the model (default: the output's stem)")
+    ad.add_argument("--synthetic", action="append", metavar="CORPUS",
+                    help="synthetic corpus folder to rehearse on (repeatable; default: a small flite corpus "
+                         "rendered once into ~/.cache/live2d-sync)")
+    ad.add_argument("--no-synthetic", action="store_true", help="no rehearsal: only the pull to the starting weights")
+    ad.add_argument("--steps", type=int, default=None, help="fine-tuning steps (default: from the minutes of speech, "
+                    "120 + 35 a minute, at most 450)")
+    ad.add_argument("--minutes", type=float, default=None, help="use only the first MINUTES of the recordings")
+    ad.add_argument("--lr", type=float, default=5e-4)
+    ad.add_argument("--own-share", type=float, default=0.5,
+                    help="share of each batch from the recordings (the rest synthetic; default 0.5)")
+    ad.add_argument("--l2-init", type=float, default=0.05, help="weight of the pull to the starting weights")
+    ad.add_argument("--batch", type=int, default=12)
+    ad.add_argument("--threads", type=int, default=2)
+    ad.add_argument("--seed", type=int, default=0)
+    ad.add_argument("-q", "--quiet", action="store_true")
+    ad.set_defaults(func=cmd_adapt)
 
     a = sub.add_parser("members", help="write each member of an ensemble as a model of its own")
     a.add_argument("model", nargs="?", default=None, help="an ensemble (default: the shipped model)")
