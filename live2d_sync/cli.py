@@ -354,7 +354,8 @@ def cmd_adapt(args) -> int:
         return _fail(f"--minutes must be above 0, not {args.minutes}")
     synthetic = [] if args.no_synthetic else (args.synthetic or None)
     cfg = AdaptConfig(steps=args.steps, lr=args.lr, own_share=args.own_share, l2_init=args.l2_init,
-                      batch_size=args.batch, threads=args.threads, seed=args.seed)
+                      batch_size=args.batch, threads=args.threads, seed=args.seed,
+                      calibrate=not args.no_calibrate)
     log = (lambda m: None) if args.quiet else main_progress
     try:
         adapt(args.dir, args.output, args.model, cfg, synthetic, args.name, log, args.minutes)
@@ -571,6 +572,9 @@ def build_parser() -> argparse.ArgumentParser:
     ad.add_argument("--own-share", type=float, default=0.5,
                     help="share of each batch from the recordings (the rest synthetic; default 0.5)")
     ad.add_argument("--l2-init", type=float, default=0.05, help="weight of the pull to the starting weights")
+    ad.add_argument("--no-calibrate", action="store_true",
+                    help="keep the starting model's closure factor (default: set it so synthetic speech gets "
+                         "the starting model's share of closures)")
     ad.add_argument("--batch", type=int, default=12)
     ad.add_argument("--threads", type=int, default=2)
     ad.add_argument("--seed", type=int, default=0)

@@ -238,4 +238,6 @@ def align_file(path: str | Path, text: str, model=None, params: AlignParams = Al
     al = viterbi(emissions(probs, silent, params), script, params)
     if al.mean_margin < MISMATCH_MARGIN:
         return None
-    return joint_labels(al, script, probs, ls.features_cfg.hop_ms)
+    # As track_file_with_text labels them: a B or P after a pause takes its silent closure.
+    return stop_closure_phase(joint_labels(al, script, probs, ls.features_cfg.hop_ms), al, script,
+                              ls.features_cfg.hop_ms)
