@@ -47,6 +47,7 @@ SKIPPED_BY_DESIGN = {
     "live2d-sync vts --room main": "needs VTube Studio and a running server (tests/test_apps_vts.py uses a stand-in)",
     "live2d-sync vts --file speech.wav --vowels": "needs VTube Studio (tests/test_apps_vts.py uses a stand-in)",
     "live2d-sync vmc --room main": "needs a running server (tests/test_apps_vmc.py follows a room)",
+    "live2d-sync adapt my-voice/ -o my-voice.onnx": "trains for minutes on recordings (tests/test_adapt.py runs it on a few seconds)",
 }
 
 OUTPUT_FLAGS = ("-o", "--output", "--out")
