@@ -271,9 +271,15 @@ class FeatureStream:
         # than a stream's few windows.)
         buf = self._buf
         assert buf.ndim == 1 and len(buf) >= (n_new - 1) * cfg.hop + cfg.win
-        windows = np.lib.stride_tricks.as_strided(buf, shape=(n_new, cfg.win),
-                                                  strides=(cfg.hop * buf.strides[0], buf.strides[0]),
-                                                  writeable=False)
+        if buf.flags.c_contiguous:
+            # The same view from the array constructor (as_strided's Python wrapper costs more
+            # than a live push's few windows).
+            windows = np.ndarray((n_new, cfg.win), np.float64, buf, 0, (cfg.hop * buf.itemsize, buf.itemsize))
+            windows.flags.writeable = False
+        else:
+            windows = np.lib.stride_tricks.as_strided(buf, shape=(n_new, cfg.win),
+                                                      strides=(cfg.hop * buf.strides[0], buf.strides[0]),
+                                                      writeable=False)
         self._buf = self._buf[n_new * cfg.hop:]
         self._static_done = n_total_frames
         return windows
@@ -292,8 +298,13 @@ class FeatureStream:
         # Frames emitted - d .. n_final - 1 + d, the stream's first and last frames repeated
         # past its ends; frame i + offset is then row d + offset of a slice, not a gather.
         # np.minimum/maximum: np.clip's argument checks cost more than the work on 2 rows.
-        j = np.minimum(np.maximum(np.arange(self._emitted - d, n_final + d), 0), last) - self._hist_start
-        around = self._hist[j]
+        lo, hi = self._emitted - d, n_final + d
+        if lo >= 0 and hi - 1 <= last and lo >= self._hist_start:
+            # No edge to repeat (every live push after the first): the rows are a slice.
+            around = self._hist[lo - self._hist_start:hi - self._hist_start]
+        else:
+            j = np.minimum(np.maximum(np.arange(lo, hi), 0), last) - self._hist_start
+            around = self._hist[j]
 
         def at(offset):
             return around[d + offset:d + offset + n_rows]
@@ -302,8 +313,9 @@ class FeatureStream:
         for n in range(1, d + 1):
             num += n * (at(n) - at(-n))
         delta = num / (2.0 * sum(n * n for n in range(1, d + 1))) if d else np.zeros_like(num)
-        static = at(0).copy()
+        static = at(0)
         if cfg.cmn_ms:
+            static = static.copy()
             from scipy.signal import lfilter  # only for mean normalisation: scipy is slow to import
 
             loud = static[:, N_STATIC - 1] >= self._cmn_gate
@@ -324,6 +336,25 @@ class FeatureStream:
         out[:, :N_STATIC] = static
         out[:, N_STATIC:] = delta
         return out
+
+    def _delta_rows(self, new_static: np.ndarray) -> tuple[np.ndarray, int] | None:
+        """:meth:`push_static` for :func:`push_static_many`: the statics appended and the stream
+        advanced as push_static does, and (the rows its deltas read, the new frames) returned
+        for the arithmetic; None, with nothing done, where push_static must run itself (an
+        edge to repeat, mean normalisation, no new frame)."""
+        d = self.cfg.delta_frames
+        n_final = max(self._emitted, self._static_done - d)
+        lo, hi = self._emitted - d, n_final + d
+        if self.cfg.cmn_ms or not d or n_final <= self._emitted or lo < max(0, self._hist_start) \
+                or hi > self._static_done:
+            return None
+        self._hist = np.concatenate([self._hist, new_static]) if len(new_static) else self._hist
+        around = self._hist[lo - self._hist_start:hi - self._hist_start]
+        self._emitted = n_final
+        keep_from = max(0, n_final - d - self._hist_start)
+        self._hist = self._hist[keep_from:]
+        self._hist_start += keep_from
+        return around, n_final - lo - d
 
     def push(self, samples: np.ndarray) -> np.ndarray:
         """(n,) float32 at ``cfg.sample_rate`` -> (m, 28) float32 feature frames now final."""
@@ -373,6 +404,37 @@ class FeatureStream:
         out = self._deltas_upto(new, n_total, n_total)
         self.finished = True
         return out
+
+
+def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray]) -> list[np.ndarray]:
+    """:meth:`FeatureStream.push_static` of many streams (a server's round): the delta
+    arithmetic of the streams with the same number of new frames runs once on all their rows
+    (the same element-wise operations in the same order as ``_deltas_upto``, so the same
+    values), instead of a dozen array calls per stream on 2-4 rows."""
+    out: list[np.ndarray | None] = [None] * len(streams)
+    groups: dict[tuple[int, int, int], list[tuple[int, np.ndarray]]] = {}
+    for k, (fs, st) in enumerate(zip(streams, statics)):
+        got = fs._delta_rows(st)
+        if got is None:
+            out[k] = fs.push_static(st)
+        else:
+            groups.setdefault((got[1], fs.cfg.delta_frames, fs.cfg.dim), []).append((k, got[0]))
+    for (n_rows, d, dim), items in groups.items():
+        around = np.stack([a for _, a in items])
+
+        def at(offset):
+            return around[:, d + offset:d + offset + n_rows]
+
+        num = np.zeros((len(items), n_rows, N_STATIC))
+        for n in range(1, d + 1):
+            num += n * (at(n) - at(-n))
+        delta = num / (2.0 * sum(n * n for n in range(1, d + 1)))
+        res = np.empty((len(items), n_rows, dim), np.float32)
+        res[:, :, :N_STATIC] = at(0)
+        res[:, :, N_STATIC:] = delta
+        for s, (k, _) in enumerate(items):
+            out[k] = res[s]
+    return out
 
 
 def fill_mel_gap(log_mel: np.ndarray, lo: int, hi: int) -> None:

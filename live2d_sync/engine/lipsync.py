@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
-from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream
+from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, push_static_many
 from .model import VisemeModel, load_model
-from .timeline import (DB_PER_LOG, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig,
+from .timeline import (_QUEUE_HOPS, DB_PER_LOG, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig,
                        VoiceLevel, silence_level, voice_heard)
 from .visemes import CANONICAL, CLOSED, MOUTH_SETS, joint_to_set_matrix, n_output_frames
 
@@ -84,7 +84,13 @@ def match_voice_level(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cf
     gain[~voice_heard(peak, floor)] = 0.0
     if not np.count_nonzero(gain):
         return feats
-    gain = gain.astype(np.float32)
+    return _add_level_gain(feats, gain, cfg)
+
+
+def _add_level_gain(feats: np.ndarray, gain, cfg: FeatureConfig) -> np.ndarray:
+    """:func:`match_voice_level`'s last step: (n,) float64 gains (an array or a list of floats),
+    not all zero, added to a copy of ``feats``."""
+    gain = np.array(gain, dtype=np.float32)   # as astype from float64: the same rounding
     out = feats.copy()
     out[:, LOG_ENERGY_INDEX] += gain
     if not cfg.cmn_ms:
@@ -169,6 +175,7 @@ class LipSync:
         self.features_cfg = info.features
         self._to_set = joint_to_set_matrix(mouth_set)
         self._to_canon = joint_to_set_matrix("canonical")
+        self._set_is_canon = bool(np.array_equal(self._to_set, self._to_canon))
         self._closed_index = self.names.index(CLOSED[mouth_set])
         self._closed_gain = info.closed_gain if timeline.closed_gain is None else timeline.closed_gain
         self._reset_hops = STATE_RESET_QUIET_MS // info.features.hop_ms
@@ -177,7 +184,18 @@ class LipSync:
         # neither its mouth nor its LSTM state), the voice level the model is given, and the
         # room's floor that the mouth's opening is read over.
         self._voice = VoiceLevel(timeline.voice_window_ms // info.features.hop_ms)
+        # The constants of silence_level, voice_heard and match_voice_level as Python floats
+        # (the same float64 values), for a live push's hop-by-hop path (_read_level_few).
+        self._voice_over = float(VOICE_OVER_FLOOR_DB / DB_PER_LOG)
+        self._fixed_silence = float(timeline.silence_log_energy)
+        self._below_voice = (float(timeline.silence_below_voice_db / DB_PER_LOG)
+                             if timeline.silence_below_voice_db > 0 else None)
+        self._target = float((VOICE_LEVEL_DBFS + 10.0 * math.log10(info.features.win)) / DB_PER_LOG)
+        self._max_cut = float(-MAX_CUT_DB / DB_PER_LOG)
+        self._max_lift = float(MAX_LIFT_DB / DB_PER_LOG)
+        self._db_per_log = float(DB_PER_LOG)
         self._resampler = Resampler(self.sample_rate, info.features.sample_rate)
+        self._same_rate = self.sample_rate == info.features.sample_rate
         self._features = FeatureStream(info.features)
         self._rest = RestOnSilence(timeline)
         self._filter = NoiseFilter(timeline, self._closed_index)
@@ -206,16 +224,20 @@ class LipSync:
         self._state = self.model.initial_state(1)
         self._quiet_run = 0           # feature frames below the silence level, up to now
         self._since_reset = 0         # feature frames since the LSTM state last started afresh
-        self._warm_tail = np.zeros((0, self.features_cfg.dim), np.float32)  # the last WARMUP_HOPS model inputs
+        # The last WARMUP_HOPS model inputs, as the pushes' parts: joined only when a refresh
+        # needs them or the parts pass a few times that many hops (see _warm_tail).
+        self._warm_parts: list[np.ndarray] = [np.zeros((0, self.features_cfg.dim), np.float32)]
+        self._warm_len = 0
         self._samples_in = 0          # at the input rate
         self._samples_model = 0       # at the model rate
         self._steps = 0               # feature frames through the model
         # (log-energy, room floor) and silence of the hops cut into pieces but not yet given
-        # their prediction.
-        self._level: list[np.ndarray] = []
-        self._silent: list[np.ndarray] = []
+        # their prediction, as Python lists (a live push adds a few and takes a few: no arrays
+        # to concatenate).
+        self._level: list[tuple[float, float]] = []
+        self._silent: list[bool] = []
         self._hop_probs: list[np.ndarray] = []  # canonical probabilities of hops not yet final
-        self._hop_level: list[np.ndarray] = []   # (log-energy, room floor) of those hops
+        self._hop_level: list[tuple[float, float]] = []   # (log-energy, room floor) of those hops
         self._hops_final = 0
         self._frames_out = 0
         self._final_labels = np.zeros(0, np.int64)
@@ -253,14 +275,49 @@ class LipSync:
     def _read_level(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """New feature frames -> (the model's input, whether each frame is silent). Keeps each
         hop's log-energy, room floor and silence for when its prediction arrives."""
+        if len(feats) <= _QUEUE_HOPS:
+            return self._read_level_few(feats)
         energy = feats[:, LOG_ENERGY_INDEX].astype(np.float64)
         peak, floor = self._voice(energy)
         silent = energy < silence_level(peak, floor, self.timeline)
-        self._level.append(np.column_stack([energy, floor]))
-        self._silent.append(silent)
+        self._level += np.column_stack([energy, floor]).tolist()
+        self._silent += silent.tolist()
         if self.timeline.match_voice_level:
             feats = match_voice_level(feats, peak, floor, self.features_cfg)
         return feats, silent
+
+    def _read_level_few(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_read_level` for a live push's few hops: the same float64 arithmetic hop by
+        hop on Python floats (silence_level, voice_heard, match_voice_level's gain), without a
+        dozen array calls each on 2-4 values."""
+        energy = feats[:, LOG_ENERGY_INDEX].tolist()   # float32 -> float64, as astype
+        pairs = self._voice.push_values(energy)
+        over, fixed, below = self._voice_over, self._fixed_silence, self._below_voice
+        rows, silent, gains, lift = [], [], [], False
+        match, target, lo, hi = self.timeline.match_voice_level, self._target, self._max_cut, self._max_lift
+        for e, (peak, floor) in zip(energy, pairs):
+            voice = peak - floor >= over
+            if below is None or not voice:
+                level = fixed
+            else:
+                level = peak - below
+                level = level if level <= fixed else fixed    # np.minimum, no NaN here
+            silent.append(e < level)
+            rows.append((e, floor))
+            if match:
+                g = 0.0
+                if voice:
+                    g = target - peak
+                    g = g if g >= lo else lo                  # np.maximum, then np.minimum
+                    g = g if g <= hi else hi
+                    lift = lift or g != 0.0
+                gains.append(g)
+        self._level += rows
+        self._silent += silent
+        silent_a = np.array(silent, dtype=bool)
+        if lift:
+            feats = _add_level_gain(feats, gains, self.features_cfg)
+        return feats, silent_a
 
     def _cuts(self, n: int, resets: list[int]) -> list[tuple[int, int]]:
         """Where the state starts afresh in the next ``n`` frames: [(offset, warm-up frames)],
@@ -286,14 +343,25 @@ class LipSync:
         here once, in order, before its prediction is used."""
         feats, silent = self._read_level(feats)
         cuts = self._cuts(len(feats), self._reset_points(silent))
-        before = np.concatenate([self._warm_tail, feats]) if any(w for _, w in cuts) else None
+        tail = self._warm_tail() if any(w for _, w in cuts) else None
+        before = np.concatenate([tail, feats]) if tail is not None else None
         pieces = [(feats[:cuts[0][0] if cuts else len(feats)], False, 0)]
         for k, (a, warm) in enumerate(cuts):
             b = cuts[k + 1][0] if k + 1 < len(cuts) else len(feats)
-            lead = before[len(self._warm_tail) + a - warm:len(self._warm_tail) + a] if warm else feats[:0]
+            lead = before[len(tail) + a - warm:len(tail) + a] if warm else feats[:0]
             pieces.append((np.concatenate([lead, feats[a:b]]) if warm else feats[a:b], True, len(lead)))
-        self._warm_tail = np.concatenate([self._warm_tail, feats])[-WARMUP_HOPS:]
+        self._warm_parts.append(feats)
+        self._warm_len += len(feats)
+        if self._warm_len >= 4 * WARMUP_HOPS:
+            self._warm_tail()
         return pieces
+
+    def _warm_tail(self) -> np.ndarray:
+        """The last WARMUP_HOPS model inputs (all of them, when fewer have passed)."""
+        if len(self._warm_parts) > 1:
+            self._warm_parts = [np.concatenate(self._warm_parts)[-WARMUP_HOPS:]]
+            self._warm_len = len(self._warm_parts[0])
+        return self._warm_parts[0]
 
     def _run_model(self, feats: np.ndarray) -> np.ndarray:
         """The model over feature frames, resetting the state at long pauses; (n, classes)."""
@@ -323,7 +391,7 @@ class LipSync:
         """
         d = self.model.info.delay_hops
         if not len(feats):
-            return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), np.zeros((0, 2))
+            return np.zeros(0, np.int64), np.zeros((0, len(CANONICAL)), np.float32), []
         if probs is None:
             probs = self._run_model(feats)
         first = self._steps
@@ -332,28 +400,32 @@ class LipSync:
         skip = max(0, d - first)
         probs = probs[skip:]
         n = len(probs)
-        level, silent = np.concatenate(self._level), np.concatenate(self._silent)
-        self._level, self._silent = [level[n:]], [silent[n:]]
-        set_probs = probs @ self._to_set
+        level, silent = self._level[:n], np.array(self._silent[:n], dtype=bool)
+        del self._level[:n], self._silent[:n]
+        canon = probs @ self._to_canon
+        # The canonical set's matrix is the canonical one: the same product, made once.
+        set_probs = canon if self._set_is_canon else probs @ self._to_set
+        canon = canon.astype(np.float32)          # a copy, before the gain below
         if self._closed_gain != 1.0:
             set_probs[:, self._closed_index] *= self._closed_gain
         labels = set_probs.argmax(axis=1)
-        labels = self._rest(labels, silent[:n])
-        return labels, (probs @ self._to_canon).astype(np.float32), level[:n]
+        labels = self._rest(labels, silent)
+        return labels, canon, level
 
     def _finalize_hops(self, labels, probs, level, final: bool) -> None:
         """Run the noise filter; append the hops it makes final."""
         self._hop_probs.append(probs)
-        self._hop_level.append(level)
+        self._hop_level += level
         out = self._filter.push(labels)
         if final:
             out = np.concatenate([out, self._filter.flush()])
         if not len(out):
             return
-        probs_all = np.concatenate(self._hop_probs)
-        level_all = np.concatenate(self._hop_level)
+        probs_all = self._hop_probs[0] if len(self._hop_probs) == 1 else np.concatenate(self._hop_probs)
         n = len(out)
-        self._hop_probs, self._hop_level = [probs_all[n:]], [level_all[n:]]
+        level_all = self._hop_level[:n]
+        del self._hop_level[:n]
+        self._hop_probs = [probs_all[n:]]
         self._final_labels = np.concatenate([self._final_labels, out])
         self._final_probs = np.concatenate([self._final_probs, probs_all[:n]])
         self._final_intensity = np.concatenate([self._final_intensity, self._intensity(level_all[:n])])
@@ -361,10 +433,14 @@ class LipSync:
 
     # --- frame level -----------------------------------------------------------------------
 
-    def _intensity(self, level: np.ndarray) -> np.ndarray:
-        """(n, 2) log-energy and room floor of final hops (the quietest hop of the last 3 s, or
+    def _intensity(self, level) -> np.ndarray:
+        """(n, 2) log-energy and room floor of final hops (an array, or a list of (log-energy,
+        floor) rows, as the stream keeps them) (the quietest hop of the last 3 s, or
         of the stream so far, so a noisy room's first seconds do not read as a voice) -> (n,)
         mouth opening, 0..1."""
+        if len(level) <= _QUEUE_HOPS:
+            return self._intensity_few(level.tolist() if isinstance(level, np.ndarray) else level)
+        level = np.asarray(level, dtype=np.float64).reshape(-1, 2)
         db = level[:, 0] * DB_PER_LOG
         if not len(db):
             return np.zeros(0, np.float32)
@@ -389,6 +465,34 @@ class LipSync:
         bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
         return np.clip((db - bottom) / (peak - bottom), 0.0, 1.0).astype(np.float32)
 
+    def _intensity_few(self, level: list) -> np.ndarray:
+        """:meth:`_intensity` for a live push's few hops: the same float64 arithmetic, hop by
+        hop on Python floats (np.maximum, and np.clip's comparisons, as conditionals)."""
+        if not level:
+            return np.zeros(0, np.float32)
+        dbl = self._db_per_log
+        decay = PEAK_DECAY_DB_PER_S * self.features_cfg.hop_ms / 1000.0
+        over, margin, span = VOICE_OVER_FLOOR_DB, NOISE_MARGIN_DB, INTENSITY_RANGE_DB
+        peak, out = self._peak_db, []
+        for e, f in level:
+            db = e * dbl
+            if peak is None:
+                peak = db
+            else:
+                q = peak - decay
+                peak = q if q > db else db
+            floor = f * dbl
+            p = floor + over
+            p = peak if peak >= p else p                   # np.maximum(peak, floor + over)
+            bottom = floor + margin
+            b = p - span
+            bottom = b if b >= bottom else bottom          # np.maximum(p - span, floor + margin)
+            x = (db - bottom) / (p - bottom)
+            x = x if x > 0.0 else 0.0                       # np.clip(x, 0, 1)
+            out.append(x if x < 1.0 else 1.0)
+        self._peak_db = peak
+        return np.array(out, dtype=np.float64).astype(np.float32)
+
     def _hop_of(self, k: np.ndarray | int):
         """The hop an output frame shows: the one its centre falls in."""
         if type(k) is int:  # the same float64 arithmetic as the array form, on one frame
@@ -407,13 +511,20 @@ class LipSync:
                 k_end += 1
         else:
             k_end = max(self._frames_out, n_frames_total)
-        k = np.arange(self._frames_out, k_end)
-        if not len(k):
-            return FrameBlock.empty(self._frames_out)
+        k0 = self._frames_out
+        if k_end <= k0:
+            return FrameBlock.empty(k0)
         # At the very end resampling can leave a frame centre just past the last hop.
-        rel = np.minimum(self._hop_of(k).astype(np.int64), self._hops_final - 1) - self._final_start
-        labels = self._hold.push(self._final_labels[rel], self._final_labels[rel] == self._closed_index)
-        block = FrameBlock(int(k[0]), labels, self._final_probs[rel], self._final_intensity[rel])
+        if k_end - k0 <= _QUEUE_HOPS:
+            # A live push's few frames: _hop_of's int form, the same float64 arithmetic.
+            last, start, hop_of = self._hops_final - 1, self._final_start, self._hop_of
+            rel = np.array([min(int(hop_of(k)), last) - start for k in range(k0, k_end)], dtype=np.int64)
+        else:
+            k = np.arange(k0, k_end)
+            rel = np.minimum(self._hop_of(k).astype(np.int64), self._hops_final - 1) - self._final_start
+        shown = self._final_labels[rel]
+        labels = self._hold.push(shown, shown == self._closed_index)
+        block = FrameBlock(k0, labels, self._final_probs[rel], self._final_intensity[rel])
         self._frames_out = k_end
         # Keep only the hops later frames can still show.
         drop = max(0, min(int(self._hop_of(k_end)), self._hops_final) - self._final_start)
@@ -431,7 +542,8 @@ class LipSync:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
         x = as_samples(samples)
         self._samples_in += len(x)
-        y = self._resampler.push(x)
+        # At the model's rate the resampler passes the (float32, 1-D) samples as they are.
+        y = x if self._same_rate and x.flags.c_contiguous else self._resampler.push(x)
         self._samples_model += len(y)
         return self._features.push_windows(y)
 
@@ -562,7 +674,8 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
             else:
                 final[a[0]] = (a[2], a[3])
         active = still
-    return [(np.concatenate(o) if o else np.zeros((0, n_classes), np.float32), st) for o, st in zip(outs, final)]
+    return [(o[0] if len(o) == 1 else np.concatenate(o) if o else np.zeros((0, n_classes), np.float32), st)
+            for o, st in zip(outs, final)]
 
 
 def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
@@ -584,11 +697,14 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
     for idx in by_config.values():
         fs = streams[idx[0]][0]._features
         static = fs.static_features(np.concatenate([windows[i] for i in idx]))
-        start = 0
+        parts, start = [], 0
         for i in idx:
             n = len(windows[i])
-            feats[i] = streams[i][0]._features.push_static(static[start:start + n])
+            parts.append(static[start:start + n])
             start += n
+        # Their deltas too: one pass over the rows of every stream with as many new frames.
+        for i, f in zip(idx, push_static_many([streams[i][0]._features for i in idx], parts)):
+            feats[i] = f
     out: list[FrameBlock | None] = [None] * len(streams)
     by_model: dict[int, list[int]] = {}
     for i, (ls, _) in enumerate(streams):
@@ -608,7 +724,8 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
             probs[i].append(p[w:])
             streams[i][0]._state = state      # the stream's last piece leaves its state
         for i in idx:
-            out[i] = streams[i][0].frames_from(feats[i], np.concatenate(probs[i]))
+            p = probs[i]
+            out[i] = streams[i][0].frames_from(feats[i], p[0] if len(p) == 1 else np.concatenate(p))
     return out
 
 

@@ -115,6 +115,7 @@ class VoiceLevel:
 
     def reset(self) -> None:
         self._hist = np.full(self.window_hops - 1, np.nan)   # the hops before the next one
+        self._recent: list[float] = []                        # hops taken since _hist was updated
         self._seen = 0                                        # hops so far
         # (hop, value) of the window's candidates for its max / min, oldest first; rebuilt
         # from _hist after a long run went the array way.
@@ -122,11 +123,22 @@ class VoiceLevel:
         self._bottom: deque[tuple[int, float]] = deque()
         self._queues_current = True
 
+    def _history(self) -> np.ndarray:
+        """``_hist`` with the hops the queues took since it was last brought up to date (a
+        live push's few hops skip the copy of the 3 s window: only the array way reads it)."""
+        if self._recent:
+            keep = self.window_hops - 1
+            ext = np.concatenate([self._hist, self._recent])
+            self._hist = ext[len(ext) - keep:]
+            self._recent = []
+        return self._hist
+
     def _rebuild_queues(self) -> None:
         self._top.clear()
         self._bottom.clear()
-        first = self._seen - len(self._hist)
-        for k, v in enumerate(self._hist.tolist()):
+        hist = self._history()
+        first = self._seen - len(hist)
+        for k, v in enumerate(hist.tolist()):
             if v == v:  # not NaN
                 self._push(first + k, v)
         self._queues_current = True
@@ -145,19 +157,42 @@ class VoiceLevel:
             bottom.popleft()
         return top[0][1], bottom[0][1]
 
+    def push_values(self, values: list[float]) -> list[tuple[float, float]]:
+        """The queue way on Python floats (up to ``_QUEUE_HOPS`` of them): [(peak, floor)]."""
+        if not self._queues_current:
+            self._rebuild_queues()
+        # _push inlined (the same steps): a call per hop costs as much as its work.
+        top, bottom, w, i = self._top, self._bottom, self.window_hops, self._seen
+        pairs = []
+        for v in values:
+            while top and top[-1][1] <= v:
+                top.pop()
+            top.append((i, v))
+            if top[0][0] <= i - w:
+                top.popleft()
+            while bottom and bottom[-1][1] >= v:
+                bottom.pop()
+            bottom.append((i, v))
+            if bottom[0][0] <= i - w:
+                bottom.popleft()
+            pairs.append((top[0][1], bottom[0][1]))
+            i += 1
+        self._seen = i
+        self._recent += values
+        if len(self._recent) >= 4 * self.window_hops:
+            self._history()
+        return pairs
+
     def __call__(self, log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n,) log-energy -> (peak (n,), floor (n,))."""
         e = np.asarray(log_energy, dtype=np.float64)
         n, w = len(e), self.window_hops
-        ext = np.concatenate([self._hist, e])
         if n <= _QUEUE_HOPS:
-            if not self._queues_current:
-                self._rebuild_queues()
-            pairs = [self._push(self._seen + k, v) for k, v in enumerate(e.tolist())]
-            out = (np.array([p for p, _ in pairs]), np.array([f for _, f in pairs]))
-        else:
-            self._queues_current = False
-            out = window_extremes(ext, w, np.fmax), window_extremes(ext, w, np.fmin)
+            pairs = self.push_values(e.tolist())
+            return np.array([p for p, _ in pairs]), np.array([f for _, f in pairs])
+        ext = np.concatenate([self._history(), e])
+        self._queues_current = False
+        out = window_extremes(ext, w, np.fmax), window_extremes(ext, w, np.fmin)
         self._hist = ext[n:]
         self._seen += n
         return out

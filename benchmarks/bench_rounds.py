@@ -1,0 +1,101 @@
+"""The engine's per-stream cost in a server round: CPU µs per stream per push of
+``push_many_blocks`` (and of the server's ``encode_round`` of its frames) with N live streams, each fed real speech in chunks of ``--chunk-ms``.
+
+    python benchmarks/bench_rounds.py [--n 40] [--chunk-ms 40] [--seconds 20] [--profile]
+
+Each stream starts at its own offset into the speech (as independent streamers would), and
+every round pushes one chunk to each stream, as ``live2d-sync serve`` does under load. The ONNX
+calls' share is shown apart: what is left is the per-stream Python the round pays.
+``--profile`` prints cProfile's top functions instead of timing.
+"""
+import argparse
+import os
+
+# Before numpy loads OpenBLAS, which reads it once: idle BLAS threads spin and burn CPU time.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from bench_latency import speech  # noqa: E402
+from machine import describe  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=40)
+    ap.add_argument("--chunk-ms", type=int, default=40)
+    ap.add_argument("--seconds", type=float, default=20)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--profile", action="store_true")
+    a = ap.parse_args()
+    from live2d_sync.engine import lipsync
+    from live2d_sync.engine.lipsync import LipSync, push_many_blocks
+    from server.engine import encode_round
+
+    rate = 16000
+    audio = speech(a.seconds + 5, rate).astype(np.float32) / np.float32(32768)
+    chunk = rate * a.chunk_ms // 1000
+    n_rounds = int(a.seconds * 1000) // a.chunk_ms
+    model = LipSync().model
+    offsets = [int(i * 4.7 * rate) % (len(audio) - n_rounds * chunk) for i in range(a.n)]
+
+    def run(timed):
+        streams = [LipSync(rate, model=model) for _ in range(a.n)]
+        cpu, enc = [], []
+        for r in range(n_rounds):
+            work = [(s, audio[o + r * chunk:o + (r + 1) * chunk]) for s, o in zip(streams, offsets)]
+            t = time.thread_time()
+            blocks = push_many_blocks(work)
+            t1 = time.thread_time()
+            encode_round([(s, [b]) for s, b in zip(streams, blocks)])
+            cpu.append(t1 - t)
+            enc.append(time.thread_time() - t1)
+        return np.array(cpu), np.array(enc)
+
+    if a.profile:
+        import cProfile
+        import pstats
+        run(False)
+        pr = cProfile.Profile()
+        pr.enable()
+        run(True)
+        pr.disable()
+        pstats.Stats(pr).sort_stats("tottime").print_stats(30)
+        return
+
+    # The model calls' own CPU time, to tell the per-stream Python apart.
+    model_cpu = [0.0]
+    run_model = model.run
+
+    def timed_run(*args, **kw):
+        t = time.thread_time()
+        try:
+            return run_model(*args, **kw)
+        finally:
+            model_cpu[0] += time.thread_time() - t
+
+    model.run = timed_run
+    print(describe())
+    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {n_rounds} rounds, load {os.getloadavg()[0]:.2f}\n")
+    print("| repeat | push_many_blocks µs per stream-push (p50 round) | mean | of which model |"
+          " encode_round µs per stream-push | ms CPU per stream-second (both) |")
+    print("|---|---|---|---|---|---|")
+    run(False)  # warm-up: ONNX Runtime's buffers, the scratch arrays
+    for k in range(a.repeats):
+        model_cpu[0] = 0.0
+        cpu, enc = run(True)
+        per = cpu / a.n * 1e6
+        print(f"| {k + 1} | {np.median(per):.0f} | {per.mean():.0f} | {model_cpu[0] / len(cpu) / a.n * 1e6:.0f} | "
+              f"{enc.mean() / a.n * 1e6:.0f} | {(cpu.sum() + enc.sum()) * 1000 / (a.n * a.seconds):.2f} |")
+    print(f"\nload after: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
