@@ -414,16 +414,29 @@ def _talking_on(speech, seconds=22.0):
 @given(st.lists(st.integers(1, 24000), min_size=1, max_size=6))
 def test_streaming_equals_offline_through_speech_without_pauses(speech_16k, sizes):
     """A voice that never pauses still gets a fresh state every REFRESH_HOPS (warmed up on the
-    hops before it), in a stream as in a file: any chunking gives the file's exact frames."""
+    hops before it), in a stream as in a file: any chunking gives the file's exact frames.
+    (Refreshes every 8 s here, so that 22 s of audio holds two.)"""
+    from live2d_sync.engine import lipsync
+
+    lipsync.REFRESH_HOPS, shipped = 800, lipsync.REFRESH_HOPS
+    try:
+        _check_refreshed_stream(speech_16k, sizes)
+    finally:
+        lipsync.REFRESH_HOPS = shipped
+
+
+def _check_refreshed_stream(speech_16k, sizes):
     audio = _talking_on(speech_16k)
     track = track_samples(audio, 16000, 24, "rhubarb")
     frames = stream(audio, sizes, fps=24, mouth_set="rhubarb")
     assert [f.to_dict() for f in frames] == [f.to_dict() for f in track.frames]
 
 
-def test_push_many_equals_single_streams_through_speech_without_pauses(speech_16k):
+def test_push_many_equals_single_streams_through_speech_without_pauses(speech_16k, monkeypatch):
+    from live2d_sync.engine import lipsync
     from live2d_sync.engine.lipsync import push_many
 
+    monkeypatch.setattr(lipsync, "REFRESH_HOPS", 800)
     a = _talking_on(speech_16k)
     b = np.concatenate([speech_16k[:7000], a])
     many, got = [LipSync(), LipSync()], [[], []]
@@ -438,9 +451,11 @@ def test_push_many_equals_single_streams_through_speech_without_pauses(speech_16
 
 def test_a_file_without_pauses_runs_in_pieces_that_show_what_one_long_run_shows(speech_16k, monkeypatch):
     """The offline path cuts pause-free speech at the refreshes (so its pieces run side by
-    side), and the warmed-up state shows almost every frame as one unbroken run would."""
+    side), and the warmed-up state shows almost every frame as one unbroken run would, even
+    refreshed every 8 s (the shipped 30 s is gentler still)."""
     from live2d_sync.engine import lipsync
 
+    monkeypatch.setattr(lipsync, "REFRESH_HOPS", 800)
     audio = _talking_on(speech_16k, 30.0)
     ls = LipSync()
     pieces = ls._pieces(ls.features_for(audio))

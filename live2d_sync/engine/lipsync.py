@@ -35,12 +35,12 @@ NOISE_MARGIN_DB = 4.0
 # cutting a file at its pauses lets the offline path run the pieces side by side through the
 # LSTM, far cheaper than one long sequence (see docs/experiments.md, export speed).
 STATE_RESET_QUIET_MS = 300
-# Speech with no such pause gets a fresh state every this many hops all the same, warmed up on
-# the WARMUP_HOPS before it (after 1 s of the voice the LSTM's state is, for what the mouth
-# shows, the state it had): a file's pieces are then never longer than this, so the offline
-# path runs them side by side however the voice talks. A stream does the same (1/8 more LSTM
-# steps in speech that never pauses). See docs/experiments.md, pause-free speech.
-REFRESH_HOPS = 800
+# Speech with no such pause gets a fresh state every this many hops (30 s) all the same, warmed
+# up on the WARMUP_HOPS before it (after 1 s of the voice the LSTM's state is, for what the mouth
+# shows, the state it had): a file's pieces are then never longer than this, so the offline path
+# runs them side by side however the voice talks. A stream does the same (1/30 more LSTM steps in
+# speech that never pauses). See docs/experiments.md, pause-free speech.
+REFRESH_HOPS = 3000
 WARMUP_HOPS = 100
 # The offline path batches the pieces of this many hops of audio at a time (5 minutes: 3
 # MB of features), so memory stays flat on files of hours.
