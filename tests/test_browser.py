@@ -1,8 +1,12 @@
 """A real browser: Chromium's fake microphone plays a real recording into the mic page
 (getUserMedia -> AudioWorklet -> websocket -> engine), and the OBS page shows the frames."""
 import base64
+import io
+import json
 import shutil
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -213,3 +217,155 @@ def test_obs_page_reconnects_after_restart(browser):
     finally:
         page.close()
         first.stop()
+
+
+def http(url, data=None, method="GET"):
+    """(status, parsed JSON) of one request, error statuses included."""
+    req = urllib.request.Request(url, data=data, method=method,
+                                 headers={"Content-Type": "audio/wav"} if data is not None else {})
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def rec_texts(page):
+    return page.evaluate("""() => Object.fromEntries(['rec-prompt', 'rec-count', 'rec-total', 'rec-status',
+        'rec-go'].map((id) => [id, document.getElementById(id).textContent]))""")
+
+
+def test_record_prompts_saves_readings(browser, tmp_path):
+    """Record prompts, as a user: the first prompt shows, Record then "Stop and save" writes the
+    fake mic's speech as NAME.wav with the prompt as NAME.txt, and the page moves on; Skip
+    moves on without saving; the folder is what ``live2d-sync adapt`` reads."""
+    import soxr
+
+    folder = tmp_path / "recordings"
+    with ServerThread(ServerConfig(port=0, recordings_dir=str(folder))) as srv:
+        status, body = http(f"{srv.http_url}/v1/prompts")
+        assert status == 200
+        prompts = body["prompts"]
+        assert len(prompts) >= 3 and all(len(p) == 2 and p[1].strip() for p in prompts)
+        n = len(prompts)
+
+        page = new_page(browser, viewport={"width": 1100, "height": 1000})
+        try:
+            page.goto(f"{srv.http_url}/mic?room=rec")
+            wait(page, "window.rec && window.rec.prompts.length > 0", "the prompts")
+            assert page.is_visible("#rec-on") and not page.is_visible("#rec-off")
+            shown = rec_texts(page)
+            assert shown["rec-prompt"] == prompts[0][1]
+            assert shown["rec-count"] == f"sentence 1 of {n}"
+            assert shown["rec-total"] == "" and shown["rec-go"] == "Record"
+            assert page.is_enabled("#rec-go")
+            assert not folder.exists() or not any(folder.iterdir())
+
+            # Record: the fake mic's file starts again with this capture (silence, the clip, silence).
+            page.evaluate("""() => { window.meterMax = 0; const m = document.getElementById('level');
+                new MutationObserver(() => { window.meterMax = Math.max(window.meterMax, parseFloat(m.style.width) || 0); })
+                    .observe(m, {attributes: true}); }""")
+            t_click = time.monotonic()
+            page.click("#rec-go")
+            wait(page, "window.rec.on", "recording to start")
+            t_on = time.monotonic()   # the page keeps chunks from rec.on, between these two times
+            assert page.text_content("#rec-go") == "Stop and save"
+            assert "on" in page.get_attribute("#rec-go", "class").split()
+            assert page.text_content("#rec-status").startswith("recording…")
+            # Skip and Back do nothing while recording: the reading belongs to the prompt shown.
+            page.click("#rec-skip")
+            page.click("#rec-back")
+            assert page.evaluate("window.rec.i") == 0 and page.text_content("#rec-prompt") == prompts[0][1]
+            clip_s = sf.info(str(CLIP)).duration
+            want_s = LEAD_S + clip_s + TAIL_S
+            chunk_ms = 20
+            wait(page, f"window.rec.chunks.length >= {int(np.ceil(want_s * 1000 / chunk_ms))}",
+                 f"{want_s:.1f} s of recording")
+            # While recording the page shows the seconds recorded and the mic's level.
+            assert page.evaluate("window.meterMax") >= 20, "the level meter did not move while recording"
+            secs = float(page.text_content("#rec-status").split()[-2])
+            assert want_s - 0.5 <= secs <= want_s + 2.0, page.text_content("#rec-status")
+            t_off = time.monotonic()
+            page.click("#rec-go")   # "Stop and save"
+            t_stopped = time.monotonic()
+            wait(page, "window.rec.saved === 1", "the reading to be saved")
+
+            # The page moved to the next prompt and says what it saved.
+            assert not page.evaluate("window.rec.on")
+            shown = rec_texts(page)
+            assert shown["rec-prompt"] == prompts[1][1]
+            assert shown["rec-count"] == f"sentence 2 of {n}"
+            assert shown["rec-total"] == "(1 saved)"
+            assert shown["rec-status"] == f"saved {prompts[0][0]}"
+            assert shown["rec-go"] == "Record" and "on" not in (page.get_attribute("#rec-go", "class") or "").split()
+
+            # NAME.wav and NAME.txt, the text exactly the prompt that was shown.
+            name = prompts[0][0]
+            assert sorted(p.name for p in folder.iterdir()) == [f"{name}.txt", f"{name}.wav"]
+            assert (folder / f"{name}.txt").read_text(encoding="utf-8") == prompts[0][1] + "\n"
+
+            # The WAV: 16-bit mono at the page's rate, as long as the recording, holding the clip.
+            rate = page.evaluate("window.rec.rate")
+            captured = page.evaluate("window.rec.chunks.reduce((a, c) => a + c.byteLength, 0)") // 2
+            info = sf.info(str(folder / f"{name}.wav"))
+            assert (info.channels, info.subtype, info.samplerate) == (1, "PCM_16", rate)
+            assert rate == 16000, "the page asks for 16 kHz, the engine's rate"
+            assert info.frames == captured
+            dur = info.frames / rate
+            assert dur >= want_s - 0.05, (dur, want_s)
+            # As long as it recorded: between the shortest and longest times it can have recorded,
+            # less a few chunks still in the worklet's queue at the stop.
+            assert t_off - t_on - 0.1 <= dur <= t_stopped - t_click + 0.05, \
+                f"{dur:.2f} s saved of {t_off - t_on:.2f}-{t_stopped - t_click:.2f} s recording"
+            audio, _ = sf.read(str(folder / f"{name}.wav"), dtype="float32")
+            rms = float(np.sqrt(np.mean(audio ** 2)))
+            assert rms > 0.01, f"the reading is near silent (RMS {rms:.4f})"
+            x, clip_rate = sf.read(str(CLIP), dtype="float32")
+            ref = x if clip_rate == rate else soxr.resample(x, clip_rate, rate).astype(np.float32)
+            off = best_offset(audio, ref)
+            corr = piecewise_correlation(audio, ref, off, rate)
+            assert corr > 0.9, f"the reading is the fake mic's clip (correlation {corr:.2f} at {off / rate:.2f} s)"
+            clip_rms = float(np.sqrt(np.mean(ref ** 2)))
+            got_rms = float(np.sqrt(np.mean(audio[off:off + len(ref)] ** 2)))
+            assert got_rms > 0.5 * clip_rms, (got_rms, clip_rms)
+
+            # Skip: the next prompt, nothing saved; Back returns to the unread one.
+            page.click("#rec-skip")
+            wait(page, "window.rec.i === 2", "the skip")
+            shown = rec_texts(page)
+            assert shown["rec-prompt"] == prompts[2][1] and shown["rec-count"] == f"sentence 3 of {n}"
+            assert shown["rec-total"] == "(1 saved)" and page.evaluate("window.rec.saved") == 1
+            page.click("#rec-back")
+            wait(page, "window.rec.i === 1", "the back")
+            assert page.text_content("#rec-prompt") == prompts[1][1]
+            assert sorted(p.name for p in folder.iterdir()) == [f"{name}.txt", f"{name}.wav"]
+            assert not page.log or not any(m.startswith("error") for m in page.log), page.log
+        finally:
+            page.close()
+
+    # The folder is what live2d-sync adapt reads: the pair, and audio its loader reads at 16 kHz.
+    pytest.importorskip("torch", reason="live2d_sync.training.adapt needs the 'train' extra")
+    from live2d_sync.training.adapt import _load_16k, find_recordings
+    pairs = find_recordings(folder)
+    assert pairs == [(folder / f"{name}.wav", prompts[0][1])]
+    y = _load_16k(pairs[0][0], 16000)
+    assert len(y) == info.frames and np.allclose(y, audio, atol=1e-4)
+
+
+def test_record_prompts_off_without_recordings(srv, browser, tmp_path):
+    """Without --recordings the section says how to turn it on, and the server refuses saves."""
+    page = new_page(browser)
+    try:
+        page.goto(f"{srv.http_url}/mic?room=recoff")
+        wait(page, "!document.getElementById('rec-off').hidden", "the record-prompts section")
+        assert page.is_visible("#rec-off") and not page.is_visible("#rec-on")
+        assert "Start the server with --recordings DIR" in page.inner_text("#rec-off")
+        assert page.evaluate("window.rec.prompts.length") == 0
+    finally:
+        page.close()
+
+    buf = io.BytesIO()
+    sf.write(buf, np.zeros(16000, np.int16), 16000, format="WAV", subtype="PCM_16")
+    status, body = http(f"{srv.http_url}/v1/recordings?name=p001&text=Hello+there", buf.getvalue(), "POST")
+    assert status == 403
+    assert body["code"] == "recordings_off" and "--recordings DIR" in body["message"], body
