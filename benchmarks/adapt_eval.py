@@ -9,6 +9,12 @@ bootstrap resamples the clips with replacement (1000 times by default), recomput
 the same resample, and reports the 95 % interval of the difference.
 
     python benchmarks/adapt_eval.py data/lj_odd --model shipped --model data/adapt_all.onnx
+
+Two-fold (each half scored by the model adapted on the other, pooled into one bootstrap over
+all the clips; the base model is scored on every fold's folder):
+
+    python benchmarks/adapt_eval.py --model shipped --fold data/lj_odd data/adapt_even.onnx \
+        --fold data/lj_even data/adapt_odd.onnx
 """
 from __future__ import annotations
 
@@ -88,8 +94,10 @@ def compare(base: np.ndarray, other: np.ndarray, j0: int, idx=None) -> dict | No
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("dir")
+    ap.add_argument("dir", nargs="?")
     ap.add_argument("--model", action="append", required=True, help="'shipped' or a path; the first is the base")
+    ap.add_argument("--fold", nargs=2, action="append", metavar=("DIR", "MODEL"), default=[],
+                    help="score MODEL on DIR (repeatable): the folds pool into one adapted row")
     ap.add_argument("--gains", default="0.7,0.85,1.0,1.11,1.25,1.45,1.7,2.0,2.5,3.2")
     ap.add_argument("--boot", type=int, default=1000)
     ap.add_argument("--mouth-set", default="rhubarb")
@@ -97,11 +105,24 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     gains = [float(g) for g in a.gains.split(",")]
     paths = [str(shipped_model_path()) if m == "shipped" else m for m in a.model]
+    if a.fold:
+        if a.dir or len(paths) != 1:
+            ap.error("--fold takes the base --model only, and no DIR")
+        a.model.append("adapted, two-fold" if len(a.fold) == 2 else f"adapted, {len(a.fold)} folds")
+        paths.append(a.fold[0][1])
+    elif not a.dir:
+        ap.error("DIR or --fold is needed")
     base_gain = VisemeModel(paths[0]).info.closed_gain
     stored = [VisemeModel(p).info.closed_gain for p in paths]
-    gains = sorted(set(gains) | set(stored))
+    gains = sorted(set(gains) | set(stored) | {VisemeModel(m).info.closed_gain for _, m in a.fold})
     j0 = gains.index(base_gain)
-    counts = [clip_counts(a.dir, VisemeModel(p), gains, a.mouth_set) for p in paths]
+    if a.fold:
+        base = VisemeModel(paths[0])
+        counts = [np.concatenate([clip_counts(d, base, gains, a.mouth_set) for d, _ in a.fold]),
+                  np.concatenate([clip_counts(d, VisemeModel(m), gains, a.mouth_set) for d, m in a.fold])]
+        a.dir = " + ".join(d for d, _ in a.fold)
+    else:
+        counts = [clip_counts(a.dir, VisemeModel(p), gains, a.mouth_set) for p in paths]
     rng = np.random.default_rng(0)
     n = counts[0].shape[0]
     boots = [rng.integers(0, n, n) for _ in range(a.boot)]

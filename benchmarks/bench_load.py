@@ -186,6 +186,8 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-ms", type=float, default=20.0)
     ap.add_argument("--all", action="store_true", help="go on after a failing N")
     ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")
+    ap.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default=None,
+                    help="the server's event loop (serve --loop; default: serve's default)")
     ap.add_argument("--json", default=None, metavar="PATH", help="also write the rows (and the machine's load) as JSON")
     ap.add_argument("--redis", default=None, metavar="URL",
                     help="two replicas sharing rooms through this Redis: publishers on one, watchers on the "
@@ -196,7 +198,7 @@ def main(argv=None) -> int:
     audio = speech(args.seconds, args.rate)
     ns = [int(v) for v in args.n.split(",")]
     rows = []
-    print(f"engine backend: {args.engine or 'default'}; server RSS and CPU include the engine process")
+    print(f"engine backend: {args.engine or 'default'}; event loop: {args.loop or 'default'}; server RSS and CPU include the engine process")
     print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
           f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
     if args.redis:
@@ -208,7 +210,7 @@ def main(argv=None) -> int:
           "---------------------------------|------------|---------------|---------------|------|")
     best = None
     for n in ns:
-        extra = ["--engine", args.engine] if args.engine else []
+        extra = (["--engine", args.engine] if args.engine else []) + (["--loop", args.loop] if args.loop else [])
         common = ("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100), *extra)
         if args.redis:
             with ServerProcess(*common, "--redis", args.redis) as srv, \
