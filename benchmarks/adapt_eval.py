@@ -104,31 +104,32 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     gains = [float(g) for g in a.gains.split(",")]
-    paths = [str(shipped_model_path()) if m == "shipped" else m for m in a.model]
-    if a.fold:
-        if a.dir or len(paths) != 1:
-            ap.error("--fold takes the base --model only, and no DIR")
-        a.model.append("adapted, two-fold" if len(a.fold) == 2 else f"adapted, {len(a.fold)} folds")
-        paths.append(a.fold[0][1])
-    elif not a.dir:
+    if a.fold and (a.dir or len(a.model) != 1):
+        ap.error("--fold takes the base --model only, and no DIR")
+    if not a.fold and not a.dir:
         ap.error("DIR or --fold is needed")
-    base_gain = VisemeModel(paths[0]).info.closed_gain
-    stored = [VisemeModel(p).info.closed_gain for p in paths]
-    gains = sorted(set(gains) | set(stored) | {VisemeModel(m).info.closed_gain for _, m in a.fold})
+    models = [VisemeModel(str(shipped_model_path()) if m == "shipped" else m) for m in a.model]
+    folds = [(d, VisemeModel(m)) for d, m in a.fold]
+    base_gain = models[0].info.closed_gain
+    gains = sorted(set(gains) | {m.info.closed_gain for m in models + [m for _, m in folds]})
     j0 = gains.index(base_gain)
-    if a.fold:
-        base = VisemeModel(paths[0])
-        counts = [np.concatenate([clip_counts(d, base, gains, a.mouth_set) for d, _ in a.fold]),
-                  np.concatenate([clip_counts(d, VisemeModel(m), gains, a.mouth_set) for d, m in a.fold])]
+    if folds:
+        # One pooled row: each fold's clips scored by its own model. The folds' stored factors
+        # differ, so the pooled row has none of its own (its "stored factor" row is the first fold's).
+        a.model.append(f"adapted, {len(folds)} folds")
+        models.append(folds[0][1])
+        counts = [np.concatenate([clip_counts(d, models[0], gains, a.mouth_set) for d, _ in folds]),
+                  np.concatenate([clip_counts(d, m, gains, a.mouth_set) for d, m in folds])]
         a.dir = " + ".join(d for d, _ in a.fold)
     else:
-        counts = [clip_counts(a.dir, VisemeModel(p), gains, a.mouth_set) for p in paths]
+        counts = [clip_counts(a.dir, m, gains, a.mouth_set) for m in models]
+    stored = [m.info.closed_gain for m in models]
     rng = np.random.default_rng(0)
     n = counts[0].shape[0]
     boots = [rng.integers(0, n, n) for _ in range(a.boot)]
     out = {"dir": a.dir, "gains": gains, "base_gain": base_gain, "models": {}}
     mb = metrics(counts[0].sum(0))
-    print(f"| model | strict % | ±1 % | closed R % | closed R±1 % | at closed P % | Δ strict (95 %) | Δ ±1 (95 %) | Δ closed R (95 %) |")
+    print("| model | strict % | ±1 % | closed R % | closed R±1 % | at closed P % | Δ strict (95 %) | Δ ±1 (95 %) | Δ closed R (95 %) |")
     print("|---|---|---|---|---|---|---|---|---|")
     print(f"| {a.model[0]} (factor {base_gain:g}) | " + " | ".join(f"{100 * mb[k][j0]:.1f}" for k in ("strict", "tol1", "closed_R", "closed_R1", "closed_P")) + " | | | |")
     for name, c, g_own in zip(a.model[1:], counts[1:], stored[1:]):

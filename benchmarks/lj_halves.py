@@ -5,9 +5,10 @@ phone alignment (linked, not copied) and a manifest. `adapt` reads only the audi
     python benchmarks/lj_halves.py ../shared/data/real_dev data
 """
 import argparse
-import csv
 import sys
 from pathlib import Path
+
+from live2d_sync.training.corpus import read_manifest, write_manifest
 
 
 def main(argv=None) -> int:
@@ -16,17 +17,13 @@ def main(argv=None) -> int:
     ap.add_argument("out", help="folder to make lj_even and lj_odd in")
     a = ap.parse_args(argv)
     src = Path(a.pack)
-    with open(src / "manifest.tsv", newline="") as f:
-        rows = list(csv.DictReader(f, delimiter="\t"))
+    rows = read_manifest(src)
     lj = [r for r in rows if r["id"].startswith("LJ")]
     for name, parity in (("lj_even", 0), ("lj_odd", 1)):
         d = Path(a.out) / name
         d.mkdir(parents=True, exist_ok=True)
         keep = [r for r in lj if int(r["id"][-1]) % 2 == parity]
-        with open(d / "manifest.tsv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]), delimiter="\t")
-            w.writeheader()
-            w.writerows(keep)
+        write_manifest(d, keep, tuple(rows[0]))
         for r in keep:
             for ext in (".wav", ".txt", ".phones.tsv"):
                 link = d / f"{r['id']}{ext}"

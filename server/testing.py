@@ -13,6 +13,21 @@ from typing import Any, Callable
 from .app import SERVER, RunningServer, Server, ServerConfig, start_server
 
 
+def http(srv_or_url, path: str, data: bytes | None = None, headers: dict | None = None,
+         method: str | None = None, timeout_s: float = 30.0) -> tuple[int, Any, bytes]:
+    """One HTTP request -> (status, headers, body), error statuses included (not raised).
+    ``srv_or_url``: a running server (``.http_url``) or a base URL."""
+    import urllib.error
+    import urllib.request
+    url = (srv_or_url if isinstance(srv_or_url, str) else srv_or_url.http_url) + path
+    req = urllib.request.Request(url, data=data, headers=headers or {}, method=method)
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as r:
+            return r.status, r.headers, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.headers, e.read()
+
+
 class ServerThread:
     def __init__(self, config: ServerConfig | None = None, start_timeout_s: float = 120.0):
         self.config = config or ServerConfig(port=0)

@@ -132,6 +132,8 @@ def test_server_streams_with_a_named_model_and_saves_recordings(adapted, tmp_pat
         with pytest.raises(urllib.error.HTTPError) as e:
             urllib.request.urlopen(req)
         assert e.value.code == 403
+        body = json.loads(e.value.read())
+        assert body["code"] == "recordings_off" and "--recordings DIR" in body["message"], body
 
 
 def test_hello_model_field_is_a_name():

@@ -1,12 +1,9 @@
 """A real browser: Chromium's fake microphone plays a real recording into the mic page
 (getUserMedia -> AudioWorklet -> websocket -> engine), and the OBS page shows the frames."""
 import base64
-import io
 import json
 import shutil
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +11,7 @@ import pytest
 import soundfile as sf
 
 from server.app import ServerConfig
-from server.testing import ServerThread
+from server.testing import ServerThread, http
 
 pytestmark = pytest.mark.slow
 
@@ -219,17 +216,6 @@ def test_obs_page_reconnects_after_restart(browser):
         first.stop()
 
 
-def http(url, data=None, method="GET"):
-    """(status, parsed JSON) of one request, error statuses included."""
-    req = urllib.request.Request(url, data=data, method=method,
-                                 headers={"Content-Type": "audio/wav"} if data is not None else {})
-    try:
-        with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
-
-
 def rec_texts(page):
     return page.evaluate("""() => Object.fromEntries(['rec-prompt', 'rec-count', 'rec-total', 'rec-status',
         'rec-go'].map((id) => [id, document.getElementById(id).textContent]))""")
@@ -243,9 +229,9 @@ def test_record_prompts_saves_readings(browser, tmp_path):
 
     folder = tmp_path / "recordings"
     with ServerThread(ServerConfig(port=0, recordings_dir=str(folder))) as srv:
-        status, body = http(f"{srv.http_url}/v1/prompts")
+        status, _, body = http(srv, "/v1/prompts")
         assert status == 200
-        prompts = body["prompts"]
+        prompts = json.loads(body)["prompts"]
         assert len(prompts) >= 3 and all(len(p) == 2 and p[1].strip() for p in prompts)
         n = len(prompts)
 
@@ -352,8 +338,9 @@ def test_record_prompts_saves_readings(browser, tmp_path):
     assert len(y) == info.frames and np.allclose(y, audio, atol=1e-4)
 
 
-def test_record_prompts_off_without_recordings(srv, browser, tmp_path):
-    """Without --recordings the section says how to turn it on, and the server refuses saves."""
+def test_record_prompts_off_without_recordings(srv, browser):
+    """Without --recordings the section says how to turn it on (the refused POST itself is
+    tests/test_adapt.py's)."""
     page = new_page(browser)
     try:
         page.goto(f"{srv.http_url}/mic?room=recoff")
@@ -363,9 +350,3 @@ def test_record_prompts_off_without_recordings(srv, browser, tmp_path):
         assert page.evaluate("window.rec.prompts.length") == 0
     finally:
         page.close()
-
-    buf = io.BytesIO()
-    sf.write(buf, np.zeros(16000, np.int16), 16000, format="WAV", subtype="PCM_16")
-    status, body = http(f"{srv.http_url}/v1/recordings?name=p001&text=Hello+there", buf.getvalue(), "POST")
-    assert status == 403
-    assert body["code"] == "recordings_off" and "--recordings DIR" in body["message"], body

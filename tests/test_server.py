@@ -5,8 +5,6 @@ import os
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +13,7 @@ import soundfile as sf
 from websockets.asyncio.client import connect
 
 from server.app import ServerConfig
-from server.testing import ServerThread
+from server.testing import ServerThread, http
 
 DATA = Path(__file__).parent / "data" / "real"
 CLIP = DATA / "LJ001-0002.wav"
@@ -292,16 +290,6 @@ def test_cli_stream_names_a_missing_or_unreadable_file(srv, tmp_path):
         out = subprocess.run([sys.executable, "-m", "server", "stream", "--room", "files", "--file", str(path),
                               "--url", srv.http_url, "--fast"], capture_output=True, text=True, timeout=120, cwd=ROOT)
         assert out.returncode == 1 and msg in out.stderr and "connect" not in out.stderr, out.stderr
-
-
-def http(srv_or_url, path, data=None, headers=None, method=None):
-    url = (srv_or_url if isinstance(srv_or_url, str) else srv_or_url.http_url) + path
-    req = urllib.request.Request(url, data=data, headers=headers or {}, method=method)
-    try:
-        with urllib.request.urlopen(req, timeout=TIMEOUT_S) as r:
-            return r.status, r.headers, r.read()
-    except urllib.error.HTTPError as e:
-        return e.code, e.headers, e.read()
 
 
 @pytest.mark.parametrize("fmt", ["json", "tsv", "xml", "dat", "frames"])
