@@ -61,6 +61,11 @@ class ServerConfig:
     preload: bool = True
     # Where engine rounds run: "thread" (in this process) or "process" (a child process).
     engine: str = "thread"
+    # Under load, an engine round starts at most this often (None: EngineWorker.ROUND_PERIOD_MS):
+    # longer rounds cost less CPU per stream and add wait (docs/performance.md, Load).
+    round_ms: float | None = None
+    # Engine processes with engine="process" (each holds a share of the streams).
+    engine_processes: int = 1
     # redis://HOST:PORT/N: share rooms with the other replicas using the same Redis
     # (server.sharing); None: rooms are this process's own.
     redis_url: str | None = None
@@ -87,6 +92,10 @@ class ServerConfig:
         if not is_loopback(self.host) and not self.token:
             raise ValueError(f"refusing to listen on {self.host}: a non-loopback address needs --token "
                              "(or LIVE2D_SYNC_TOKEN), since anyone who can reach it could stream and watch")
+        if self.round_ms is not None and not 0 <= self.round_ms <= 250:
+            raise ValueError(f"--round-ms {self.round_ms:g} is outside 0..250 ms")
+        if not 1 <= self.engine_processes <= 64:
+            raise ValueError(f"--engine-processes {self.engine_processes} is outside 1..64")
 
 
 class Server:
@@ -96,7 +105,8 @@ class Server:
         self.config = config
         self.limits = config.limits
         self.hub = Hub(config.limits)
-        self.worker = EngineWorker(config.engine)
+        self.worker = EngineWorker(config.engine, round_period_ms=config.round_ms,
+                                   processes=config.engine_processes)
         self.render_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-render")
         self.export_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-export")
         self.export_lock = asyncio.Lock()
@@ -878,12 +888,15 @@ async def _on_startup(app: web.Application) -> None:
     srv = app[SERVER]
     srv.worker.start()
     if srv.config.preload:
-        probe = await srv.worker.new_stream(48000, 24, "canonical", srv.config.model)
-        srv.lookahead_ms = float(probe.lookahead_ms)
-        srv.worker.close_job(srv.worker.job(probe, lambda frames: None, 48000))
-        for path in srv.config.models.values():   # named models load now too, not on a first hello
-            extra = await srv.worker.new_stream(48000, 24, "canonical", path)
-            srv.worker.close_job(srv.worker.job(extra, lambda frames: None, 48000))
+        # Every engine process loads every model now (named models too), not on a first hello:
+        # probes held at once land on different processes (a new stream goes to the emptiest).
+        n_procs = getattr(srv.worker.backend, "processes", 1)
+        for k, path in enumerate([srv.config.model, *srv.config.models.values()]):
+            probes = [await srv.worker.new_stream(48000, 24, "canonical", path) for _ in range(n_procs)]
+            if k == 0:
+                srv.lookahead_ms = float(probes[0].lookahead_ms)
+            for probe in probes:
+                srv.worker.close_job(srv.worker.job(probe, lambda frames: None, 48000))
         try:
             await srv.art(srv.default_character())
         except Exception as e:  # the visemes still stream; only OBS frames need the art

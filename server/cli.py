@@ -34,10 +34,17 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-speed", type=float, default=None, metavar="X",
                    help="how many times real time a publisher may stream after a 5 s burst (default 8)")
     # The default is the mode that carried the most streams in benchmarks/bench_load.py
-    # (2026-12-21, 2 shared cores: thread 40 at p95 142 ms, process 30; docs/performance.md, Load).
-    p.add_argument("--engine", choices=["thread", "process"], default="thread",
-                   help="run the engine in a thread of the server (default, it carries the most streams and "
-                        "uses 60 MB less) or in a child process")
+    # (2026-12-22, 2 cores: one engine process per core held p95 <= 150 ms at 160 streams, the
+    # thread engine at 100; docs/performance.md, Load).
+    p.add_argument("--engine", choices=["thread", "process"], default="process",
+                   help="run the engine in child processes (default: it carries the most streams) or in a "
+                        "thread of the server (less CPU per stream at light load, 130 MB less memory)")
+    p.add_argument("--engine-processes", type=int, default=None, metavar="N",
+                   help="with --engine process: N engine processes, each holding a share of the streams "
+                        "(default: one per core)")
+    p.add_argument("--round-ms", type=float, default=None, metavar="MS",
+                   help="under load, start an engine round at most every MS ms (default 40): longer "
+                        "rounds carry more streams per core and add up to that much wait")
     p.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default="asyncio",
                    help="event loop: asyncio's, uvloop (pip install uvloop), or auto (uvloop when installed)")
     p.add_argument("--redis", default=None, metavar="URL",
@@ -91,6 +98,9 @@ def serve_command(args: argparse.Namespace) -> int:
                  if v is not None}
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
+    if args.engine_processes is not None and args.engine != "process":
+        print("live2d-sync serve: --engine-processes needs --engine process", file=sys.stderr)
+        return 2
     try:
         default_model, models = _models(args)
     except ValueError as e:
@@ -98,6 +108,7 @@ def serve_command(args: argparse.Namespace) -> int:
         return 2
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
                           default_character=args.character, limits=limits, engine=args.engine,
+                          round_ms=args.round_ms, engine_processes=_engine_processes(args),
                           redis_url=args.redis, model=default_model, models=models,
                           recordings_dir=getattr(args, "recordings", None))
     try:
@@ -193,6 +204,13 @@ def _models(args) -> tuple[str | None, dict[str, str]]:
         except Exception as e:  # a missing file, not an ONNX model, not a live2d-sync model
             raise ValueError(f"model {name} ({path}) does not load: {e}") from None
     return default, named
+
+
+def _engine_processes(args) -> int:
+    """serve --engine-processes, or one engine process per core (1 with the thread engine)."""
+    if args.engine_processes is not None:
+        return args.engine_processes
+    return max(1, os.cpu_count() or 1) if args.engine == "process" else 1
 
 
 def run_loop(coro, which: str = "asyncio"):

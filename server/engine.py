@@ -11,8 +11,9 @@ Where a round runs is a *backend*:
 
 - ``thread``: a worker thread of the server process. Simple; the engine's Python code then
   shares the GIL with the event loop.
-- ``process``: a child process that holds every stream's engine state; a round is one message
-  each way over a pipe. The event loop keeps its own core and the engine gets the other.
+- ``process``: child processes (one by default) that hold the streams' engine state, each a
+  share of them; a round is one message each way over each child's pipe, and the children run
+  side by side. The event loop keeps its GIL to itself and the engine gets the other cores.
 
 Streams of a round are pushed together with the engine's ``push_many_blocks([(stream,
 samples)])``, which runs their LSTM steps as one batched call per time step (falling back to
@@ -168,11 +169,12 @@ class ThreadBackend:
 
 @dataclass(frozen=True)
 class RemoteStream:
-    """A stream whose engine state lives in the engine process."""
+    """A stream whose engine state lives in an engine process (``child``: which one)."""
 
     id: int
     sample_rate: int
     lookahead_ms: float
+    child: int = 0
 
 
 def _child_main(conn) -> None:
@@ -212,61 +214,118 @@ def _child_main(conn) -> None:
             return
 
 
-class ProcessBackend:
-    """Rounds in a child process. Called only from the worker thread (one request at a time),
-    so the pipe needs no lock; a dead child is restarted and its streams fail."""
-
-    name = "process"
+class _Child:
+    """One engine process and its end of the pipe; restarted when found dead."""
 
     def __init__(self):
-        self._ids = itertools.count(1)
-        self._proc = None
-        self._conn = None
-        self._lock = threading.Lock()
-        self.batched = _batched_push() is not None
+        self.proc = None
+        self.conn = None
+        self.streams: set[int] = set()   # ids of the streams it holds
 
-    def _ensure(self):
-        if self._proc is not None and self._proc.is_alive():
+    def ensure(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
             return
         import multiprocessing as mp
         ctx = mp.get_context("spawn")  # never fork a process that runs an event loop and threads
         parent, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_child_main, args=(child,), name="live2d-engine", daemon=True)
-        self._proc.start()
+        self.proc = ctx.Process(target=_child_main, args=(child,), name="live2d-engine", daemon=True)
+        self.proc.start()
         child.close()
-        self._conn = parent
+        self.conn = parent
+        self.streams.clear()             # a new process holds none of the old one's streams
 
-    def _ask(self, msg):
-        with self._lock:
-            self._ensure()
+    def died(self, e: BaseException) -> RuntimeError:
+        self.proc = None
+        return RuntimeError(f"the engine process died ({e}); its streams are lost")
+
+    def close(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
             try:
-                self._conn.send(msg)
-                return self._conn.recv()
-            except (EOFError, OSError, BrokenPipeError) as e:
-                self._proc = None
-                raise RuntimeError(f"the engine process died ({e}); its streams are lost") from None
+                self.conn.send(("stop",))
+            except Exception:
+                pass
+            self.proc.join(5)
+            if self.proc.is_alive():
+                self.proc.kill()
+        self.proc = None
+
+
+class ProcessBackend:
+    """Rounds in ``processes`` child processes, each holding a share of the streams (a new
+    stream goes to the one holding fewest). A round sends every child its streams' audio
+    before waiting for any, so the children run side by side on their own cores. Called only
+    from the worker thread (one request at a time); a dead child is restarted and its
+    streams fail."""
+
+    name = "process"
+
+    def __init__(self, processes: int = 1):
+        if processes < 1:
+            raise ValueError(f"engine processes must be at least 1, not {processes}")
+        self._ids = itertools.count(1)
+        self._children = [_Child() for _ in range(processes)]
+        self._lock = threading.Lock()
+        self.batched = _batched_push() is not None
+
+    @property
+    def processes(self) -> int:
+        return len(self._children)
 
     def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None) -> RemoteStream:
         sid = next(self._ids)
-        lookahead, exc = self._ask(("new", sid, sample_rate, fps, mouth_set, model))
-        if exc is not None:
-            raise exc
-        return RemoteStream(sid, sample_rate, lookahead)
+        with self._lock:
+            k = min(range(len(self._children)), key=lambda i: len(self._children[i].streams))
+            child = self._children[k]
+            child.ensure()
+            try:
+                child.conn.send(("new", sid, sample_rate, fps, mouth_set, model))
+                lookahead, exc = child.conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as e:
+                raise child.died(e) from None
+            if exc is not None:
+                raise exc
+            child.streams.add(sid)
+        return RemoteStream(sid, sample_rate, lookahead, k)
 
     def round(self, work, drops) -> list:
-        return self._ask(("round", [(s.id, x, f) for s, x, f in work], [s.id for s in drops]))
+        with self._lock:
+            parts: dict[int, tuple[list, list, list]] = {}
+            for i, (s, x, f) in enumerate(work):
+                part = parts.setdefault(s.child, ([], [], []))
+                part[0].append(i)
+                part[1].append((s.id, x, f))
+            for s in drops:
+                parts.setdefault(s.child, ([], [], []))[2].append(s.id)
+                self._children[s.child].streams.discard(s.id)
+            out: list = [None] * len(work)
+            sent = []
+            for k, (idx, items, dropped) in parts.items():
+                child = self._children[k]
+                try:
+                    child.ensure()
+                    child.conn.send(("round", items, dropped))
+                    sent.append((k, idx, items))
+                except (EOFError, OSError, BrokenPipeError) as e:
+                    err = child.died(e)
+                    for i in idx:
+                        out[i] = (None, err)
+            for k, idx, items in sent:
+                child = self._children[k]
+                try:
+                    got = child.conn.recv()
+                except (EOFError, OSError, BrokenPipeError) as e:
+                    err = child.died(e)
+                    got = [(None, err)] * len(idx)
+                for i, (sid, _, flush), r in zip(idx, items, got):
+                    out[i] = r
+                    if flush or r[1] is not None:
+                        child.streams.discard(sid)
+            return out
 
     def close(self) -> None:
         with self._lock:
-            if self._proc is not None and self._proc.is_alive():
-                try:
-                    self._conn.send(("stop",))
-                except Exception:
-                    pass
-                self._proc.join(5)
-                if self._proc.is_alive():
-                    self._proc.kill()
-            self._proc = None
+            for child in self._children:
+                child.close()
 
 
 class StreamJob:
@@ -311,13 +370,14 @@ class EngineWorker:
     ROUND_PERIOD_MS = 40.0
     FULL_PACE_STREAMS = 16
 
-    def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None):
+    def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None,
+                 processes: int = 1):
         self.round_period_s = (self.ROUND_PERIOD_MS if round_period_ms is None else round_period_ms) / 1000.0
         self._last_start: float | None = None
         self._last_size = 0
         if backend not in BACKENDS:
             raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
-        self.backend = ProcessBackend() if backend == "process" else ThreadBackend()
+        self.backend = ProcessBackend(processes) if backend == "process" else ThreadBackend()
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-engine")
         self._jobs: set[StreamJob] = set()      # jobs with audio or a flush waiting
         self._calls: list[tuple[tuple, asyncio.Future]] = []
@@ -491,6 +551,8 @@ class EngineWorker:
             return round(float(np.percentile(np.asarray(values), q)), 3) if values else None
         return {
             "backend": self.backend.name, "batched": bool(self.backend.batched),
+            "round_period_ms": round(1000 * self.round_period_s, 3),
+            "processes": getattr(self.backend, "processes", 0),
             "rounds": self.rounds, "pushes": self.pushes, "busy_s": round(self.busy_s, 3),
             "streams_waiting": len(self._jobs),
             "round_ms_p50": pct(self.round_ms, 50), "round_ms_p95": pct(self.round_ms, 95),

@@ -168,6 +168,22 @@ class ServerProcess:
             return 0.0
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
+    def thread_cpu_s(self) -> dict[str, float]:
+        """CPU seconds of each of the server's threads, by thread name (the main thread runs the
+        event loop; ``live2d-engine_0`` the engine rounds); threads of one name are summed."""
+        import os
+        out: dict[str, float] = {}
+        for tid in os.listdir(f"/proc/{self.pid}/task") if os.path.isdir(f"/proc/{self.pid}/task") else []:
+            try:
+                name = open(f"/proc/{self.pid}/task/{tid}/comm").read().strip()
+                fields = open(f"/proc/{self.pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(tid) == self.pid:
+                name = "event loop"
+            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        return out
+
     def children_cpu_s(self) -> float:
         """CPU of the server's live children (the engine process)."""
         return sum(self.cpu_s(c) for c in _children(self.pid))

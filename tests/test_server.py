@@ -513,6 +513,28 @@ def test_serve_refuses_public_address_without_token():
     assert out.returncode == 2 and "--token" in out.stderr
 
 
+def test_a_longer_round_period_gives_the_same_frames():
+    """`serve --round-ms 80` (fewer, longer engine rounds: less CPU per stream, more wait)
+    changes when frames are made, not which: concurrent streams still get the export's frames."""
+    rate, chunks = pcm16_chunks(CLIP)
+    with ServerThread(ServerConfig(port=0, round_ms=80)) as s:
+        async def go():
+            return await asyncio.gather(*(publish(f"{s.ws_url}/v1/stream?room=slow{i}", {"type": "hello",
+                                                  "sample_rate": rate}, chunks) for i in range(3)))
+        want = expected_frames()
+        for _, events in run(go()):
+            assert [as_export_entry(e) for e in visemes(events)] == want
+        assert json.loads(http(s, "/v1/stats")[2])["engine"]["round_period_ms"] == 80
+
+
+def test_serve_refuses_a_round_period_out_of_range():
+    with pytest.raises(ValueError, match="--round-ms 500"):
+        ServerConfig(round_ms=500).check()
+    out = subprocess.run([sys.executable, "-m", "server", "serve", "--port", "0", "--round-ms", "-1"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2 and "--round-ms -1 is outside 0..250 ms" in out.stderr
+
+
 # --- the engine in a child process -------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -534,6 +556,88 @@ def test_process_engine_frames_equal_export(srv_process):
         assert [as_export_entry(e) for e in visemes(events)] == want
     stats = json.loads(http(srv_process, "/v1/stats")[2])
     assert stats["engine"]["backend"] == "process"
+
+
+def test_engine_processes_share_the_streams_and_each_gets_the_export_frames():
+    """With two engine processes, both load the model at start-up, concurrent streams are
+    spread over both, and every stream still gets exactly the export's frames."""
+    rate, chunks = pcm16_chunks(CLIP)
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2)) as s:
+        children = s.server.worker.backend._children
+        assert all(c.proc is not None and c.proc.is_alive() for c in children)  # warmed before accepting
+
+        async def go():
+            return await asyncio.gather(*(publish(f"{s.ws_url}/v1/stream?room=pp{i}", {"type": "hello",
+                                                  "sample_rate": rate}, chunks, paced_s=0.01) for i in range(4)))
+        want = expected_frames()
+        held = []
+
+        def spy(srv):
+            held.append([len(c.streams) for c in srv.worker.backend._children])
+        results = []
+
+        async def watch_spread():
+            task = asyncio.ensure_future(go())
+            await asyncio.sleep(0.5)
+            s.call(spy)
+            results.extend(await task)
+        run(watch_spread())
+        for _, events in results:
+            assert [as_export_entry(e) for e in visemes(events)] == want
+        assert held and held[0] == [2, 2]
+        assert json.loads(http(s, "/v1/stats")[2])["engine"]["processes"] == 2
+
+
+def test_a_dead_engine_process_loses_only_its_own_streams():
+    """An engine process killed mid-stream fails the streams it held, with an error naming
+    what happened; the other process's streams go on to the export's frames, and a new stream
+    afterwards works."""
+    import signal as _signal
+    rate, chunks = pcm16_chunks(CLIP)
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2)) as s:
+        backend = s.server.worker.backend
+
+        async def publish_through(room):
+            """Publish, reading events as they come, until end, an error or the server closes."""
+            from websockets.exceptions import ConnectionClosed
+            async with connect(f"{s.ws_url}/v1/stream?room={room}", max_size=None) as ws:
+                await ws.send(json.dumps({"type": "hello", "sample_rate": rate}))
+                assert (await recv_json(ws))["type"] == "ready"
+                events = []
+
+                async def reader():
+                    try:
+                        async for m in ws:
+                            events.append(json.loads(m))
+                            if events[-1]["type"] in ("end", "error"):
+                                return
+                    except ConnectionClosed:
+                        pass
+                task = asyncio.ensure_future(reader())
+                try:
+                    for c in chunks:
+                        await asyncio.sleep(0.01)
+                        await ws.send(c)
+                    await ws.send(json.dumps({"type": "end"}))
+                except ConnectionClosed:
+                    pass
+                await asyncio.wait_for(task, 60)
+                return events
+
+        async def go():
+            tasks = [asyncio.ensure_future(publish_through(f"dead{i}")) for i in range(2)]
+            await asyncio.sleep(1.0)
+            victim = next(c for c in backend._children if c.streams)
+            os.kill(victim.proc.pid, _signal.SIGKILL)
+            return await asyncio.gather(*tasks)
+        outs = run(go())
+        ends = [events[-1] for events in outs]
+        failed = [e for e in ends if e["type"] == "error"]
+        ok = [events for events, e in zip(outs, ends) if e["type"] == "end"]
+        assert len(failed) == 1 and failed[0]["code"] == "internal_error" and "engine process died" in failed[0]["message"]
+        assert len(ok) == 1 and [as_export_entry(e) for e in visemes(ok[0])] == expected_frames()
+        _, events = run(publish(f"{s.ws_url}/v1/stream?room=after", {"type": "hello", "sample_rate": rate}, chunks))
+        assert [as_export_entry(e) for e in visemes(events)] == expected_frames()
 
 
 def test_process_engine_refusal_and_disconnect(srv_process):

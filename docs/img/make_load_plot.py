@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     for ax in (ax_cpu, ax_p95):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("python benchmarks/bench_load.py --seconds 20 --all (2 cores, shared machine); "
+    fig.suptitle("python benchmarks/bench_load.py --seconds 20 --all (2 cores); "
                  "filled: passed (p95 <= 150 ms, nothing lost), hollow: failed", fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
