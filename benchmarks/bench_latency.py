@@ -126,13 +126,15 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=int, default=16000,
                     help="stream sample rate (the mic page sends 16000; a browser's native rate is 48000)")
     ap.add_argument("--chunk-ms", type=float, default=20.0)
+    ap.add_argument("--engine", choices=["thread", "process"], default=None,
+                    help="the started server's engine (serve --engine; default: serve's)")
     args = ap.parse_args(argv)
 
     from server.testing import ServerProcess
     proc = None
     url = args.url
     if url is None:
-        proc = ServerProcess().__enter__()
+        proc = ServerProcess(*(["--engine", args.engine] if args.engine else [])).__enter__()
         url = proc.ws_url
     try:
         audio = speech(args.seconds, args.rate)
