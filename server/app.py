@@ -59,7 +59,8 @@ class ServerConfig:
     # Load the model (and the default character) before accepting, so the first stream does
     # not pay for it.
     preload: bool = True
-    # Where engine rounds run: "thread" (in this process) or "process" (a child process).
+    # Where engine rounds run: "thread" (in this process; the default for an embedded server and
+    # the tests) or "process" (child processes; `serve`'s default, one per core).
     engine: str = "thread"
     # Under load, an engine round starts at most this often (None: EngineWorker.ROUND_PERIOD_MS):
     # longer rounds cost less CPU per stream and add wait (docs/performance.md, Load).
