@@ -11,9 +11,9 @@ Where a round runs is a *backend*:
 
 - ``thread``: a worker thread of the server process. Simple; the engine's Python code then
   shares the GIL with the event loop.
-- ``process``: child processes (one by default) that hold the streams' engine state, each a
-  share of them; a round is one message each way over each child's pipe, and the children run
-  side by side. The event loop keeps its GIL to itself and the engine gets the other cores.
+- ``process``: child processes (``serve`` starts one per core), each holding a share of the
+  streams' engine state; a round is one message each way over each child's pipe, and the
+  children run side by side. The event loop keeps its GIL to itself.
 
 Streams of a round are pushed together with the engine's ``push_many_blocks([(stream,
 samples)])``, which runs their LSTM steps as one batched call per time step (falling back to
