@@ -248,12 +248,10 @@ def main(argv=None) -> int:
             with ServerProcess(*common) as srv:
                 wait_idle(srv)
                 cpu0, w0 = srv.cpu_s() + srv.children_cpu_s(), time.perf_counter()
-                threads0 = srv.thread_cpu_s()
+                loop0 = srv.cpu_s(thread=srv.pid)
                 r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
                 r["server_cpu_s"] = srv.cpu_s() + srv.children_cpu_s() - cpu0
-                threads1 = srv.thread_cpu_s()
-                r["loop_cpu_s"] = threads1.get("event loop", 0.0) - threads0.get("event loop", 0.0)
-                r["engine_cpu_s"] = r["server_cpu_s"] - r["loop_cpu_s"]
+                r["loop_cpu_s"] = srv.cpu_s(thread=srv.pid) - loop0
                 r["server_cpu"] = r["server_cpu_s"] / (time.perf_counter() - w0)
                 r["rss_mb"] = max(r["rss_mb"], 0) + (srv.children_rss_bytes() or 0) / 2 ** 20
         ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0

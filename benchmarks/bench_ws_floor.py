@@ -10,8 +10,9 @@ child. Servers:
 
 - ``aiohttp``: an aiohttp websocket handler that reads each message and drops it (serve's
   publisher sockets, less everything serve does with the audio);
-- ``aiohttp+write``: the same, writing one 80-byte text frame every second message (serve's
-  one write per recipient per 40 ms round);
+- ``aiohttp+write``: the same, writing one 80-byte text frame every second message the way
+  serve writes (``server.app._writable``, ``server.protocol.ws_text_frames``; serve's one write
+  per recipient per 40 ms round);
 - ``asyncio``: a bare asyncio Protocol that answers the upgrade and discards the bytes (the event
   loop's own cost per message, under any websocket library).
 
@@ -61,17 +62,20 @@ async def _serve(kind: str, port: int) -> None:
         await loop.create_server(_Discard, "127.0.0.1", port)
     else:
         from aiohttp import WSMsgType, web
+
+        from server.app import _writable
+        from server.protocol import ws_text_frames
         write = kind == "aiohttp+write"
+        frame = ws_text_frames(["x" * 80])  # one 80-byte event, framed as serve frames a round's
 
         async def handle(request):
             ws = web.WebSocketResponse(compress=False)
             await ws.prepare(request)
-            frame = b"\x81\x50" + b"x" * 80  # one unmasked 80-byte text frame
             n = 0
             while (await ws.receive()).type == WSMsgType.BINARY:
                 n += 1
                 if write and n % 2 == 0:
-                    ws._writer.transport.write(frame)
+                    _writable(ws).write(frame)   # serve's direct write to a socket that keeps up
             return ws
 
         app = web.Application()

@@ -891,9 +891,9 @@ async def _on_startup(app: web.Application) -> None:
     if srv.config.preload:
         # Every engine process loads every model now (named models too), not on a first hello:
         # probes held at once land on different processes (a new stream goes to the emptiest).
-        n_procs = getattr(srv.worker.backend, "processes", 1)
+        n_probes = max(1, srv.worker.backend.processes)
         for k, path in enumerate([srv.config.model, *srv.config.models.values()]):
-            probes = [await srv.worker.new_stream(48000, 24, "canonical", path) for _ in range(n_procs)]
+            probes = [await srv.worker.new_stream(48000, 24, "canonical", path) for _ in range(n_probes)]
             if k == 0:
                 srv.lookahead_ms = float(probes[0].lookahead_ms)
             for probe in probes:

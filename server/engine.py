@@ -149,6 +149,7 @@ class ThreadBackend:
     """Rounds on the worker thread, streams are engine objects in this process."""
 
     name = "thread"
+    processes = 0   # engine processes: none, the rounds run in the server's own
 
     def __init__(self):
         self._batched = _batched_push()
@@ -552,7 +553,7 @@ class EngineWorker:
         return {
             "backend": self.backend.name, "batched": bool(self.backend.batched),
             "round_period_ms": round(1000 * self.round_period_s, 3),
-            "processes": getattr(self.backend, "processes", 0),
+            "processes": self.backend.processes,
             "rounds": self.rounds, "pushes": self.pushes, "busy_s": round(self.busy_s, 3),
             "streams_waiting": len(self._jobs),
             "round_ms_p50": pct(self.round_ms, 50), "round_ms_p95": pct(self.round_ms, 95),

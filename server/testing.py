@@ -159,30 +159,17 @@ class ServerProcess:
         from .app import rss_bytes
         return rss_bytes(self.pid)
 
-    def cpu_s(self, pid: int | None = None) -> float:
-        """User + system CPU seconds the server (or one of its children) has used."""
+    def cpu_s(self, pid: int | None = None, thread: int | None = None) -> float:
+        """User + system CPU seconds the server (or one of its children) has used; with
+        ``thread``, that thread's alone (the server's own pid is its main thread, the event loop)."""
         import os
+        pid = pid or self.pid
+        path = f"/proc/{pid}/task/{thread}/stat" if thread else f"/proc/{pid}/stat"
         try:
-            fields = open(f"/proc/{pid or self.pid}/stat").read().rsplit(")", 1)[1].split()
+            fields = open(path).read().rsplit(")", 1)[1].split()
         except OSError:
             return 0.0
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-    def thread_cpu_s(self) -> dict[str, float]:
-        """CPU seconds of each of the server's threads, by thread name (the main thread runs the
-        event loop; ``live2d-engine_0`` the engine rounds); threads of one name are summed."""
-        import os
-        out: dict[str, float] = {}
-        for tid in os.listdir(f"/proc/{self.pid}/task") if os.path.isdir(f"/proc/{self.pid}/task") else []:
-            try:
-                name = open(f"/proc/{self.pid}/task/{tid}/comm").read().strip()
-                fields = open(f"/proc/{self.pid}/task/{tid}/stat").read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(tid) == self.pid:
-                name = "event loop"
-            out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        return out
 
     def children_cpu_s(self) -> float:
         """CPU of the server's live children (the engine process)."""

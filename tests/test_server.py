@@ -592,7 +592,7 @@ def test_a_dead_engine_process_loses_only_its_own_streams():
     """An engine process killed mid-stream fails the streams it held, with an error naming
     what happened; the other process's streams go on to the export's frames, and a new stream
     afterwards works."""
-    import signal as _signal
+    import signal
     rate, chunks = pcm16_chunks(CLIP)
     with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2)) as s:
         backend = s.server.worker.backend
@@ -628,7 +628,7 @@ def test_a_dead_engine_process_loses_only_its_own_streams():
             tasks = [asyncio.ensure_future(publish_through(f"dead{i}")) for i in range(2)]
             await asyncio.sleep(1.0)
             victim = next(c for c in backend._children if c.streams)
-            os.kill(victim.proc.pid, _signal.SIGKILL)
+            os.kill(victim.proc.pid, signal.SIGKILL)
             return await asyncio.gather(*tasks)
         outs = run(go())
         ends = [events[-1] for events in outs]
