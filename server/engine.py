@@ -176,6 +176,7 @@ class RemoteStream:
     sample_rate: int
     lookahead_ms: float
     child: int = 0
+    generation: int = 0   # which start of that child holds it: a restarted child holds none
 
 
 def _child_main(conn) -> None:
@@ -222,10 +223,18 @@ class _Child:
         self.proc = None
         self.conn = None
         self.streams: set[int] = set()   # ids of the streams it holds
+        self.generation = 0              # how many times it has been started
+        self.lost: RuntimeError | None = None   # what the streams of earlier starts learn
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.is_alive()
 
     def ensure(self) -> None:
-        if self.proc is not None and self.proc.is_alive():
+        if self.alive:
             return
+        if self.generation and self.proc is not None:   # found dead, not yet reported (died() was not called)
+            self.died(f"exit code {self.proc.exitcode}")
         import multiprocessing as mp
         ctx = mp.get_context("spawn")  # never fork a process that runs an event loop and threads
         parent, child = ctx.Pipe()
@@ -234,10 +243,13 @@ class _Child:
         child.close()
         self.conn = parent
         self.streams.clear()             # a new process holds none of the old one's streams
+        self.generation += 1
 
-    def died(self, e: BaseException) -> RuntimeError:
+    def died(self, e) -> RuntimeError:
+        """The process is gone (``e``: how it was found so): its streams are lost."""
         self.proc = None
-        return RuntimeError(f"the engine process died ({e}); its streams are lost")
+        self.lost = RuntimeError(f"the engine process died ({e}); its streams are lost")
+        return self.lost
 
     def close(self) -> None:
         if self.proc is not None and self.proc.is_alive():
@@ -255,8 +267,8 @@ class ProcessBackend:
     """Rounds in ``processes`` child processes, each holding a share of the streams (a new
     stream goes to the one holding fewest). A round sends every child its streams' audio
     before waiting for any, so the children run side by side on their own cores. Called only
-    from the worker thread (one request at a time); a dead child is restarted and its
-    streams fail."""
+    from the worker thread (one request at a time); a dead child is restarted and the streams
+    it held fail, saying so."""
 
     name = "process"
 
@@ -286,24 +298,32 @@ class ProcessBackend:
             if exc is not None:
                 raise exc
             child.streams.add(sid)
-        return RemoteStream(sid, sample_rate, lookahead, k)
+        return RemoteStream(sid, sample_rate, lookahead, k, child.generation)
 
     def round(self, work, drops) -> list:
         with self._lock:
-            parts: dict[int, tuple[list, list, list]] = {}
+            for child in self._children:
+                if child.generation and not child.alive:   # died since the last round
+                    child.ensure()
+            out: list = [None] * len(work)
+            parts: dict[int, tuple[list, list, list]] = {}   # child -> (work index, items, drops)
             for i, (s, x, f) in enumerate(work):
+                child = self._children[s.child]
+                if s.generation != child.generation:          # held by a start that died
+                    out[i] = (None, child.lost)
+                    continue
                 part = parts.setdefault(s.child, ([], [], []))
                 part[0].append(i)
                 part[1].append((s.id, x, f))
             for s in drops:
-                parts.setdefault(s.child, ([], [], []))[2].append(s.id)
-                self._children[s.child].streams.discard(s.id)
-            out: list = [None] * len(work)
+                child = self._children[s.child]
+                if s.generation == child.generation:
+                    child.streams.discard(s.id)
+                    parts.setdefault(s.child, ([], [], []))[2].append(s.id)
             sent = []
             for k, (idx, items, dropped) in parts.items():
                 child = self._children[k]
                 try:
-                    child.ensure()
                     child.conn.send(("round", items, dropped))
                     sent.append((k, idx, items))
                 except (EOFError, OSError, BrokenPipeError) as e:
