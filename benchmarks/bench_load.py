@@ -12,8 +12,9 @@ watcher got every frame. Server memory is its peak RSS during the run. Server CP
 server process's (and its engine child's) user + system time over the run; "CPU ms per
 stream-second" divides it by the streams' audio (N x seconds), so it is the cost of one live
 stream with its watcher; "of which event loop" is the main thread's share (the network side:
-websocket reads and writes, the protocol's Python), the rest being the engine's thread (or
-process) and the few others. The client runs in this process, the server in another.
+websocket reads and writes, the protocol's Python), "of which engine processes" the children's
+(with ``--engine process``), the rest being the server's engine thread (with processes: sending
+rounds to the children and reading their answers) and the few others. The client runs in this process, the server in another.
 """
 from __future__ import annotations
 
@@ -202,6 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--all", action="store_true", help="go on after a failing N")
     ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")
     ap.add_argument("--engine-processes", type=int, default=None, help="serve --engine-processes")
+    ap.add_argument("--engine-fill", type=int, default=None, help="serve --engine-fill")
     ap.add_argument("--round-ms", type=float, default=None, help="the server's round period (serve --round-ms)")
     ap.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default=None,
                     help="the server's event loop (serve --loop; default: serve's default)")
@@ -215,21 +217,22 @@ def main(argv=None) -> int:
     audio = speech(args.seconds, args.rate)
     ns = [int(v) for v in args.n.split(",")]
     rows = []
-    print(f"engine backend: {args.engine or 'default'}{f' x {args.engine_processes}' if args.engine_processes else ''}; event loop: {args.loop or 'default'}; round period: {args.round_ms or 'default'}; server RSS and CPU include the engine process")
+    print(f"engine backend: {args.engine or 'default'}{f' x {args.engine_processes}' if args.engine_processes else ''}{f', fill {args.engine_fill}' if args.engine_fill else ''}; event loop: {args.loop or 'default'}; round period: {args.round_ms or 'default'}; server RSS and CPU include the engine process")
     print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
           f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
     if args.redis:
         print(f"two replicas sharing rooms through {args.redis}: publishers on one, watchers on the other")
     print()
     print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU "
-          "| server CPU ms per stream-second | of which event loop | client CPU | streams/round | audio/push ms | pass |")
+          "| server CPU ms per stream-second | of which event loop | of which engine processes | client CPU | streams/round | audio/push ms | pass |")
     print("|-----|--------|--------|--------|-------------|--------|---------------|------------|"
-          "---------------------------------|---------------------|------------|---------------|---------------|------|")
+          "---------------------------------|---------------------|---------------------------|------------|---------------|---------------|------|")
     best = None
     for n in ns:
         extra = (["--engine", args.engine] if args.engine else []) + (["--loop", args.loop] if args.loop else []) + \
             (["--round-ms", f"{args.round_ms:g}"] if args.round_ms is not None else []) + \
-            (["--engine-processes", str(args.engine_processes)] if args.engine_processes else [])
+            (["--engine-processes", str(args.engine_processes)] if args.engine_processes else []) + \
+            (["--engine-fill", str(args.engine_fill)] if args.engine_fill else [])
         common = ("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100), *extra)
         if args.redis:
             with ServerProcess(*common, "--redis", args.redis) as srv, \
@@ -248,21 +251,23 @@ def main(argv=None) -> int:
             with ServerProcess(*common) as srv:
                 wait_idle(srv)
                 cpu0, w0 = srv.cpu_s() + srv.children_cpu_s(), time.perf_counter()
-                loop0 = srv.cpu_s(thread=srv.pid)
+                loop0, kids0 = srv.cpu_s(thread=srv.pid), srv.children_cpu_s()
                 r = asyncio.run(run_load(srv.ws_url, n, audio, args.rate, args.chunk_ms, srv.rss_bytes))
                 r["server_cpu_s"] = srv.cpu_s() + srv.children_cpu_s() - cpu0
                 r["loop_cpu_s"] = srv.cpu_s(thread=srv.pid) - loop0
+                r["children_cpu_s"] = srv.children_cpu_s() - kids0
                 r["server_cpu"] = r["server_cpu_s"] / (time.perf_counter() - w0)
                 r["rss_mb"] = max(r["rss_mb"], 0) + (srv.children_rss_bytes() or 0) / 2 ** 20
         ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0
         r["server_ms_per_stream_s"] = 1000.0 * r["server_cpu_s"] / (n * args.seconds)
         loop_ms = 1000.0 * r["loop_cpu_s"] / (n * args.seconds) if "loop_cpu_s" in r else None
+        kids_ms = 1000.0 * r["children_cpu_s"] / (n * args.seconds) if "children_cpu_s" in r else None
         r["ok"] = ok
         r["loadavg"] = os.getloadavg()
         rows.append(r)
         print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "
               f"{r['errors']:6d} | {r['rss_mb']:13.0f} | {100 * r['server_cpu']:9.0f}% | "
-              f"{r['server_ms_per_stream_s']:31.2f} | {'-' if loop_ms is None else f'{loop_ms:.2f}':>19} | {100 * r['client_cpu']:9.0f}% | {r['engine']['round_size_mean']:13} | "
+              f"{r['server_ms_per_stream_s']:31.2f} | {'-' if loop_ms is None else f'{loop_ms:.2f}':>19} | {'-' if kids_ms is None else f'{kids_ms:.2f}':>25} | {100 * r['client_cpu']:9.0f}% | {r['engine']['round_size_mean']:13} | "
               f"{r['engine']['push_audio_ms_p50']:13} | {'yes' if ok else 'NO':>4} |", flush=True)
         if ok:
             best = r

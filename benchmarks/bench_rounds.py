@@ -34,6 +34,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--paced", action="store_true",
+                    help="start a round every --chunk-ms and sleep between, as the server does, instead of back to back")
     a = ap.parse_args()
     from live2d_sync.engine import lipsync
     from live2d_sync.engine.lipsync import LipSync, push_many_blocks
@@ -49,7 +51,10 @@ def main():
     def run(timed):
         streams = [LipSync(rate, model=model) for _ in range(a.n)]
         cpu, enc = [], []
+        start = time.perf_counter()
         for r in range(n_rounds):
+            if a.paced and (wait := start + r * a.chunk_ms / 1000 - time.perf_counter()) > 0:
+                time.sleep(wait)
             work = [(s, audio[o + r * chunk:o + (r + 1) * chunk]) for s, o in zip(streams, offsets)]
             t = time.thread_time()
             blocks = push_many_blocks(work)
@@ -83,7 +88,7 @@ def main():
 
     model.run = timed_run
     print(describe())
-    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {n_rounds} rounds, load {os.getloadavg()[0]:.2f}\n")
+    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {n_rounds} rounds{' paced in real time' if a.paced else ''}, load {os.getloadavg()[0]:.2f}\n")
     print("| repeat | push_many_blocks µs per stream-push (p50 round) | mean | of which model |"
           " encode_round µs per stream-push | ms CPU per stream-second (both) |")
     print("|---|---|---|---|---|---|")

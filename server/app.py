@@ -65,8 +65,11 @@ class ServerConfig:
     # Under load, an engine round starts at most this often (None: EngineWorker.ROUND_PERIOD_MS):
     # longer rounds cost less CPU per stream and add wait (docs/performance.md, Load).
     round_ms: float | None = None
-    # Engine processes with engine="process" (each holds a share of the streams).
+    # Engine processes with engine="process" (each holds a share of the streams), and how many
+    # streams one takes before the next is used (ProcessBackend.FILL_STREAMS; 1 spreads them
+    # from the first).
     engine_processes: int = 1
+    engine_fill_streams: int | None = None
     # redis://HOST:PORT/N: share rooms with the other replicas using the same Redis
     # (server.sharing); None: rooms are this process's own.
     redis_url: str | None = None
@@ -97,6 +100,8 @@ class ServerConfig:
             raise ValueError(f"--round-ms {self.round_ms:g} is outside 0..250 ms")
         if not 1 <= self.engine_processes <= 64:
             raise ValueError(f"--engine-processes {self.engine_processes} is outside 1..64")
+        if self.engine_fill_streams is not None and not 1 <= self.engine_fill_streams <= 100000:
+            raise ValueError(f"--engine-fill {self.engine_fill_streams} is outside 1..100000")
 
 
 class Server:
@@ -107,7 +112,7 @@ class Server:
         self.limits = config.limits
         self.hub = Hub(config.limits)
         self.worker = EngineWorker(config.engine, round_period_ms=config.round_ms,
-                                   processes=config.engine_processes)
+                                   processes=config.engine_processes, fill_streams=config.engine_fill_streams)
         self.render_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-render")
         self.export_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-export")
         self.export_lock = asyncio.Lock()
@@ -890,10 +895,10 @@ async def _on_startup(app: web.Application) -> None:
     srv.worker.start()
     if srv.config.preload:
         # Every engine process loads every model now (named models too), not on a first hello:
-        # probes held at once land on different processes (a new stream goes to the emptiest).
+        # a probe stream on each.
         n_probes = max(1, srv.worker.backend.processes)
         for k, path in enumerate([srv.config.model, *srv.config.models.values()]):
-            probes = [await srv.worker.new_stream(48000, 24, "canonical", path) for _ in range(n_probes)]
+            probes = [await srv.worker.new_stream(48000, 24, "canonical", path, child=c) for c in range(n_probes)]
             if k == 0:
                 srv.lookahead_ms = float(probes[0].lookahead_ms)
             for probe in probes:

@@ -42,6 +42,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--engine-processes", type=int, default=None, metavar="N",
                    help="with --engine process: N engine processes, each holding a share of the streams "
                         "(default: one per core)")
+    p.add_argument("--engine-fill", type=int, default=None, metavar="N",
+                   help="with --engine process: a new stream goes to the first engine process holding "
+                        "fewer than N (default 48), else to the emptiest; 1 spreads streams evenly from the first")
     p.add_argument("--round-ms", type=float, default=None, metavar="MS",
                    help="under load, start an engine round at most every MS ms (default 40): longer "
                         "rounds carry more streams per core and add up to that much wait")
@@ -98,9 +101,10 @@ def serve_command(args: argparse.Namespace) -> int:
                  if v is not None}
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
-    if args.engine_processes is not None and args.engine != "process":
-        print("live2d-sync serve: --engine-processes needs --engine process", file=sys.stderr)
-        return 2
+    for flag, value in (("--engine-processes", args.engine_processes), ("--engine-fill", args.engine_fill)):
+        if value is not None and args.engine != "process":
+            print(f"live2d-sync serve: {flag} needs --engine process", file=sys.stderr)
+            return 2
     try:
         default_model, models = _models(args)
     except ValueError as e:
@@ -109,6 +113,7 @@ def serve_command(args: argparse.Namespace) -> int:
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
                           default_character=args.character, limits=limits, engine=args.engine,
                           round_ms=args.round_ms, engine_processes=_engine_processes(args),
+                          engine_fill_streams=args.engine_fill,
                           redis_url=args.redis, model=default_model, models=models,
                           recordings_dir=getattr(args, "recordings", None))
     try:

@@ -158,7 +158,8 @@ class ThreadBackend:
     def batched(self) -> bool:
         return self._batched is not None
 
-    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None):
+    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
+                   child: int | None = None):
         return new_stream(sample_rate, fps, mouth_set, model)
 
     def round(self, work, drops) -> list:
@@ -264,17 +265,22 @@ class _Child:
 
 
 class ProcessBackend:
-    """Rounds in ``processes`` child processes, each holding a share of the streams (a new
-    stream goes to the one holding fewest). A round sends every child its streams' audio
-    before waiting for any, so the children run side by side on their own cores. Called only
-    from the worker thread (one request at a time); a dead child is restarted and the streams
-    it held fail, saying so."""
+    """Rounds in ``processes`` child processes, each holding a share of the streams. A round
+    sends every child its streams' audio before waiting for any, so the children run side by
+    side on their own cores. Called only from the worker thread (one request at a time); a dead
+    child is restarted and the streams it held fail, saying so."""
 
     name = "process"
+    # A new stream goes to the first child holding fewer than this many, else to the one holding
+    # fewest: a round costs each child it wakes about a millisecond whatever its size (a child
+    # woken from sleep starts cold), so light loads share one child's rounds, and heavy loads
+    # are still split evenly (docs/performance.md, Load).
+    FILL_STREAMS = 48
 
-    def __init__(self, processes: int = 1):
+    def __init__(self, processes: int = 1, fill_streams: int | None = None):
         if processes < 1:
             raise ValueError(f"engine processes must be at least 1, not {processes}")
+        self.fill_streams = self.FILL_STREAMS if fill_streams is None else fill_streams
         self._ids = itertools.count(1)
         self._children = [_Child() for _ in range(processes)]
         self._lock = threading.Lock()
@@ -284,10 +290,12 @@ class ProcessBackend:
     def processes(self) -> int:
         return len(self._children)
 
-    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None) -> RemoteStream:
+    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
+                   child: int | None = None) -> RemoteStream:
+        """``child``: the engine process to hold it (None: chosen by FILL_STREAMS)."""
         sid = next(self._ids)
         with self._lock:
-            k = min(range(len(self._children)), key=lambda i: len(self._children[i].streams))
+            k = child if child is not None else self._place()
             child = self._children[k]
             child.ensure()
             try:
@@ -299,6 +307,11 @@ class ProcessBackend:
                 raise exc
             child.streams.add(sid)
         return RemoteStream(sid, sample_rate, lookahead, k, child.generation)
+
+    def _place(self) -> int:
+        held = [len(c.streams) for c in self._children]
+        return next((k for k, n in enumerate(held) if n < self.fill_streams),
+                    min(range(len(held)), key=held.__getitem__))
 
     def round(self, work, drops) -> list:
         with self._lock:
@@ -392,13 +405,13 @@ class EngineWorker:
     FULL_PACE_STREAMS = 16
 
     def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None,
-                 processes: int = 1):
+                 processes: int = 1, fill_streams: int | None = None):
         self.round_period_s = (self.ROUND_PERIOD_MS if round_period_ms is None else round_period_ms) / 1000.0
         self._last_start: float | None = None
         self._last_size = 0
         if backend not in BACKENDS:
             raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
-        self.backend = ProcessBackend(processes) if backend == "process" else ThreadBackend()
+        self.backend = ProcessBackend(processes, fill_streams) if backend == "process" else ThreadBackend()
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-engine")
         self._jobs: set[StreamJob] = set()      # jobs with audio or a flush waiting
         self._calls: list[tuple[tuple, asyncio.Future]] = []
@@ -438,11 +451,13 @@ class EngineWorker:
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     # --- the API the drivers use ---------------------------------------------------------------
-    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None):
+    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
+                         child: int | None = None):
         """A new engine stream (``.lookahead_ms``, ``.sample_rate``); ValueError if refused.
-        ``model``: an ONNX file (None: the shipped model)."""
+        ``model``: an ONNX file (None: the shipped model); ``child``: the engine process to
+        hold it (None: the backend chooses)."""
         fut = self._loop.create_future()
-        self._calls.append(((sample_rate, fps, mouth_set, model), fut))
+        self._calls.append(((sample_rate, fps, mouth_set, model, child), fut))
         self._wake.set()
         return await fut
 

@@ -121,6 +121,50 @@ def test_batched_streams_equal_their_own_pushes(speech_16k):
         assert [f.to_dict() for f in got[i]] == [f.to_dict() for f in solo[i]]
 
 
+def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16k):
+    """A server round of a dozen streams (their voice levels read together as arrays) gives
+    every stream exactly the blocks its own pushes give, through pauses, from the first hop,
+    and when a stream leaves the batch for a push of another size and comes back."""
+    from live2d_sync.engine import lipsync
+    from live2d_sync.engine.lipsync import push_many_blocks
+
+    audio = np.concatenate([_with_pauses(speech_16k), speech_16k])
+    offsets = [0, 640, 3000, 9000, 16000, 20000, 31000, 40000, 47000, 52000, 60000, 64000]
+    rng = np.random.default_rng(5)
+    # Most rounds give every stream 40 ms (the server under load); some give one stream
+    # another size, and a few give all 20 ms or 30 ms.
+    plan = []
+    for _ in range(240):
+        n = int(rng.choice([640, 640, 640, 320, 480]))
+        sizes = [n] * len(offsets)
+        if rng.random() < 0.2:
+            sizes[int(rng.integers(len(offsets)))] = int(rng.choice([160, 960, 1000]))
+        plan.append(sizes)
+    many = [LipSync() for _ in offsets]
+    solo = [LipSync() for _ in offsets]
+    pos = list(offsets)
+    calls = []
+    real = lipsync._read_level_many
+    lipsync._read_level_many = lambda s, f: calls.append(len(s)) or real(s, f)
+    try:
+        for sizes in plan:
+            chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
+            got = push_many_blocks(list(zip(many, chunks)))
+            for ls, x, g in zip(solo, chunks, got):
+                want = ls.push_block(x)
+                assert g.start == want.start
+                assert np.array_equal(g.viseme, want.viseme)
+                assert np.array_equal(g.probabilities, want.probabilities)
+                assert np.array_equal(g.intensity, want.intensity)
+            pos = [p + n for p, n in zip(pos, sizes)]
+    finally:
+        lipsync._read_level_many = real
+    assert calls and max(calls) == len(offsets) and min(calls) < len(offsets)
+    for a, b in zip(many, solo):
+        fa, fb = a.flush_block(), b.flush_block()
+        assert np.array_equal(fa.viseme, fb.viseme) and np.array_equal(fa.probabilities, fb.probabilities)
+
+
 def test_closure_factor_comes_with_the_model_unless_the_timeline_sets_one(speech_16k, tmp_path):
     """A model's stored closure factor sets how readily it closes the mouth; an explicit one wins."""
     onnx = pytest.importorskip("onnx")

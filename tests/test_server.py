@@ -535,6 +535,14 @@ def test_serve_refuses_a_round_period_out_of_range():
     assert out.returncode == 2 and "--round-ms -1 is outside 0..250 ms" in out.stderr
 
 
+def test_serve_refuses_an_engine_fill_it_cannot_use():
+    with pytest.raises(ValueError, match="--engine-fill 0"):
+        ServerConfig(engine="process", engine_fill_streams=0).check()
+    out = subprocess.run([sys.executable, "-m", "server", "serve", "--port", "0", "--engine", "thread",
+                          "--engine-fill", "4"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2 and "--engine-fill needs --engine process" in out.stderr
+
+
 # --- the engine in a child process -------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -558,11 +566,13 @@ def test_process_engine_frames_equal_export(srv_process):
     assert stats["engine"]["backend"] == "process"
 
 
-def test_engine_processes_share_the_streams_and_each_gets_the_export_frames():
-    """With two engine processes, both load the model at start-up, concurrent streams are
-    spread over both, and every stream still gets exactly the export's frames."""
+@pytest.mark.parametrize("fill, spread", [(1, [2, 2]), (3, [3, 1])])
+def test_engine_processes_share_the_streams_and_each_gets_the_export_frames(fill, spread):
+    """With two engine processes, both load the model at start-up, concurrent streams fill the
+    first process up to its share before the second takes any, and every stream still gets
+    exactly the export's frames."""
     rate, chunks = pcm16_chunks(CLIP)
-    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2)) as s:
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=fill)) as s:
         children = s.server.worker.backend._children
         assert all(c.proc is not None and c.proc.is_alive() for c in children)  # warmed before accepting
 
@@ -578,13 +588,16 @@ def test_engine_processes_share_the_streams_and_each_gets_the_export_frames():
 
         async def watch_spread():
             task = asyncio.ensure_future(go())
-            await asyncio.sleep(0.5)
-            s.call(spy)
+            for _ in range(100):     # until all four are placed (a busy machine connects slowly)
+                await asyncio.sleep(0.05)
+                s.call(spy)
+                if sum(held[-1]) == 4:
+                    break
             results.extend(await task)
         run(watch_spread())
         for _, events in results:
             assert [as_export_entry(e) for e in visemes(events)] == want
-        assert held and held[0] == [2, 2]
+        assert held[-1] == spread
         assert json.loads(http(s, "/v1/stats")[2])["engine"]["processes"] == 2
 
 
@@ -594,7 +607,7 @@ def test_a_dead_engine_process_loses_only_its_own_streams():
     afterwards works."""
     import signal
     rate, chunks = pcm16_chunks(CLIP)
-    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2)) as s:
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=1)) as s:
         backend = s.server.worker.backend
 
         async def publish_through(room):

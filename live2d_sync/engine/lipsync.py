@@ -336,12 +336,14 @@ class LipSync:
         self._since_reset = s
         return cuts
 
-    def _pieces(self, feats: np.ndarray) -> list[tuple[np.ndarray, bool, int]]:
+    def _pieces(self, feats: np.ndarray, read: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> list[tuple[np.ndarray, bool, int]]:
         """New feature frames -> the model's input, cut where the state starts afresh:
         [(frames, starts afresh, warm-up frames leading them)]. A refreshed piece begins with
         the WARMUP_HOPS frames before its cut, whose outputs are dropped. Every frame passes
-        here once, in order, before its prediction is used."""
-        feats, silent = self._read_level(feats)
+        here once, in order, before its prediction is used. ``read``: what :meth:`_read_level`
+        gives for ``feats``, when a batcher already read it (:func:`_read_level_many`)."""
+        feats, silent = self._read_level(feats) if read is None else read
         cuts = self._cuts(len(feats), self._reset_points(silent))
         tail = self._warm_tail() if any(w for _, w in cuts) else None
         before = np.concatenate([tail, feats]) if tail is not None else None
@@ -678,6 +680,82 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
             for o, st in zip(outs, final)]
 
 
+# A round's streams with as many new hops read their level together (_read_level_many) when at
+# least this many share their settings; fewer take the per-stream way, which needs no arrays
+# gathered (see docs/experiments.md, batched level reading).
+_MANY_LEVEL_STREAMS = 8
+
+
+def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:meth:`LipSync._read_level` of streams sharing their settings, each with the same
+    number n (<= _QUEUE_HOPS) of new frames, done on (streams, n) arrays: the same float64
+    arithmetic (comparisons, one subtraction, np.minimum and np.maximum, which Python floats
+    give too), so every stream gets exactly its own call's values and state."""
+    ls0, n = streams[0], len(feats[0])
+    w = ls0._voice.window_hops
+    frames = np.stack(feats)                                                                # (S, n, dim)
+    energy = frames[:, :, LOG_ENERGY_INDEX].astype(np.float64)                              # (S, n)
+    x = np.concatenate([np.stack([ls._voice._history() for ls in streams]), energy], axis=1)   # (S, w - 1 + n)
+    # The window of new hop j is x[:, j:j + w]: all n share x[:, n - 1:w]; the rest is a
+    # running max (min) from the left edge's side and from the right's. NaN (no hop yet) counts
+    # as no value, as in VoiceLevel.
+    core_hi, core_lo = np.fmax.reduce(x[:, n - 1:w], axis=1), np.fmin.reduce(x[:, n - 1:w], axis=1)
+    left, right = x[:, :n - 1][:, ::-1], x[:, w:]
+    peak = np.empty((len(streams), n))
+    floor = np.empty((len(streams), n))
+    peak[:, 0], floor[:, 0] = core_hi, core_lo
+    if n > 1:
+        lh = np.fmax.accumulate(left, axis=1)[:, ::-1]     # lh[:, j] = max x[:, j:n - 1]
+        ll = np.fmin.accumulate(left, axis=1)[:, ::-1]
+        rh, rl = np.fmax.accumulate(right, axis=1), np.fmin.accumulate(right, axis=1)  # x[:, w:w + j + 1]
+        peak[:, 0] = np.fmax(core_hi, lh[:, 0])
+        floor[:, 0] = np.fmin(core_lo, ll[:, 0])
+        for j in range(1, n):
+            hi, lo = np.fmax(core_hi, rh[:, j - 1]), np.fmin(core_lo, rl[:, j - 1])
+            if j < n - 1:
+                hi, lo = np.fmax(hi, lh[:, j]), np.fmin(lo, ll[:, j])
+            peak[:, j], floor[:, j] = hi, lo
+    for i, ls in enumerate(streams):
+        v = ls._voice
+        v._hist = x[i, n:]
+        v._seen += n
+        v._queues_current = False
+    voice = peak - floor >= ls0._voice_over
+    fixed, below = ls0._fixed_silence, ls0._below_voice
+    level = np.full(peak.shape, fixed) if below is None else np.where(voice, np.minimum(peak - below, fixed), fixed)
+    silent = energy < level
+    rows, silent_rows = np.stack([energy, floor], axis=2).tolist(), silent.tolist()
+    lifted = feats
+    if ls0.timeline.match_voice_level:
+        gains = np.where(voice, np.minimum(np.maximum(ls0._target - peak, ls0._max_cut), ls0._max_lift), 0.0)
+        lift = np.count_nonzero(gains, axis=1).tolist()
+        if any(lift):
+            # _add_level_gain on every stream at once; a stream with no gain keeps its frames.
+            moved = _add_level_gain(frames.reshape(-1, frames.shape[2]), gains.reshape(-1), ls0.features_cfg)
+            moved = moved.reshape(frames.shape)
+            lifted = [moved[i] if lift[i] else f for i, f in enumerate(feats)]
+    for i, ls in enumerate(streams):
+        ls._level += rows[i]
+        ls._silent += silent_rows[i]
+    return list(zip(lifted, silent))
+
+
+def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """For each stream, its new frames' :meth:`LipSync._read_level` when a group of at least
+    _MANY_LEVEL_STREAMS streams with the same settings and frame count read it together, else
+    None (the stream reads its own)."""
+    out: list = [None] * len(streams)
+    groups: dict[tuple, list[int]] = {}
+    for i, (ls, f) in enumerate(zip(streams, feats)):
+        if 0 < len(f) <= _QUEUE_HOPS and type(ls)._read_level is LipSync._read_level:
+            groups.setdefault((len(f), ls.timeline, ls.features_cfg, ls._voice.window_hops), []).append(i)
+    for idx in groups.values():
+        if len(idx) >= _MANY_LEVEL_STREAMS:
+            for i, r in zip(idx, _read_level_many([streams[i] for i in idx], [feats[i] for i in idx])):
+                out[i] = r
+    return out
+
+
 def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
     """Push audio to many streams sharing one model, batching their features and LSTM steps;
     each stream gets exactly the frames its own ``push`` would give (see :func:`_run_rows`).
@@ -709,11 +787,12 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
     by_model: dict[int, list[int]] = {}
     for i, (ls, _) in enumerate(streams):
         by_model.setdefault(id(ls.model), []).append(i)
+    reads = _read_levels([ls for ls, _ in streams], feats)
     for idx in by_model.values():
         # Every stream's pieces (cut at its pauses) are rows of one batched run.
         rows, owner, warm = [], [], []
         for i in idx:
-            pieces = streams[i][0]._pieces(feats[i])
+            pieces = streams[i][0]._pieces(feats[i], reads[i])
             rows += streams[i][0]._piece_rows(pieces)
             owner += [i] * len(pieces)
             warm += [w for _, _, w in pieces]
