@@ -122,7 +122,8 @@ def test_batched_streams_equal_their_own_pushes(speech_16k):
 
 
 def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16k):
-    """A server round of a dozen streams (their voice levels read together as arrays) gives
+    """A server round of a dozen streams (their voice levels read, and their mouths decided and
+    filtered, together as arrays) gives
     every stream exactly the blocks its own pushes give, through pauses, from the first hop,
     and when a stream leaves the batch for a push of another size and comes back."""
     from live2d_sync.engine import lipsync
@@ -143,9 +144,10 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
     many = [LipSync() for _ in offsets]
     solo = [LipSync() for _ in offsets]
     pos = list(offsets)
-    calls = []
-    real = lipsync._read_level_many
+    calls, finished = [], []
+    real, real_finish = lipsync._read_level_many, lipsync._finish_many
     lipsync._read_level_many = lambda s, f: calls.append(len(s)) or real(s, f)
+    lipsync._finish_many = lambda s, p: finished.append(len(s)) or real_finish(s, p)
     try:
         for sizes in plan:
             chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
@@ -158,8 +160,9 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
                 assert np.array_equal(g.intensity, want.intensity)
             pos = [p + n for p, n in zip(pos, sizes)]
     finally:
-        lipsync._read_level_many = real
+        lipsync._read_level_many, lipsync._finish_many = real, real_finish
     assert calls and max(calls) == len(offsets) and min(calls) < len(offsets)
+    assert finished and max(finished) == len(offsets) and min(finished) < len(offsets)
     for a, b in zip(many, solo):
         fa, fb = a.flush_block(), b.flush_block()
         assert np.array_equal(fa.viseme, fb.viseme) and np.array_equal(fa.probabilities, fb.probabilities)

@@ -17,8 +17,8 @@ import numpy as np
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
 from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, push_static_many
 from .model import VisemeModel, load_model
-from .timeline import (_QUEUE_HOPS, DB_PER_LOG, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence, TimelineConfig,
-                       VoiceLevel, silence_level, voice_heard)
+from .timeline import (_QUEUE_HOPS, DB_PER_LOG, REST_CLASS, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence,
+                       TimelineConfig, VoiceLevel, silence_level, voice_heard)
 from .visemes import CANONICAL, CLOSED, MOUTH_SETS, joint_to_set_matrix, n_output_frames
 
 SUPPORTED_FPS = (12, 24, 30, 60)
@@ -740,6 +740,48 @@ def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[
     return list(zip(lifted, silent))
 
 
+def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarray]:
+    """Each stream's :meth:`LipSync.windows_for` of its audio. Streams at the model's rate,
+    given float32 blocks of one length with as many samples carried over, buffer and
+    pre-emphasise theirs as one (streams, samples) array when at least _MANY_LEVEL_STREAMS
+    share that: the same float64 operations on each row."""
+    out: list = [None] * len(streams)
+    groups: dict[tuple, list[int]] = {}
+    for i, (ls, x) in enumerate(streams):
+        fs = ls._features
+        if (type(x) is np.ndarray and x.dtype == np.float32 and x.ndim == 1 and len(x) and ls._same_rate
+                and not ls._finished and not fs.finished and type(ls).windows_for is LipSync.windows_for):
+            groups.setdefault((len(x), len(fs._buf), fs.cfg), []).append(i)
+    for (m, kept, cfg), idx in groups.items():
+        if len(idx) < _MANY_LEVEL_STREAMS:
+            continue
+        x = np.stack([streams[i][1] for i in idx])                        # (S, m) float32
+        if not np.isfinite(x).all():
+            continue                                                      # each says which of them is bad
+        fss = [streams[i][0]._features for i in idx]
+        buf = np.empty((len(idx), kept + m))
+        buf[:, :kept] = np.stack([fs._buf for fs in fss])
+        emph = buf[:, kept:]
+        emph[:, 0] = x[:, 0].astype(np.float64) - cfg.preemphasis * np.array([fs._prev for fs in fss])
+        np.multiply(x[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
+        np.subtract(x[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
+        n_new = max(0, (kept + m - cfg.win) // cfg.hop + 1)
+        views = np.lib.stride_tricks.as_strided(buf, shape=(len(idx), n_new, cfg.win),
+                                                strides=(buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize),
+                                                writeable=False)
+        last = x[:, -1].tolist()
+        for s, (i, fs) in enumerate(zip(idx, fss)):
+            ls = streams[i][0]
+            ls._samples_in += m
+            ls._samples_model += m
+            fs._prev = last[s]
+            fs._samples_in += m
+            fs._buf = buf[s, n_new * cfg.hop:]
+            fs._static_done += n_new
+            out[i] = views[s]
+    return [w if w is not None else ls.windows_for(x) for w, (ls, x) in zip(out, streams)]
+
+
 def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """For each stream, its new frames' :meth:`LipSync._read_level` when a group of at least
     _MANY_LEVEL_STREAMS streams with the same settings and frame count read it together, else
@@ -766,7 +808,7 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
 def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameBlock]:
     """:func:`push_many` as array blocks, one per stream (what its ``push_block`` would give):
     the server encodes its events from these without making a Frame per frame."""
-    windows = [ls.windows_for(x) for ls, x in streams]
+    windows = _windows_many(streams)
     # One feature computation for every stream's new windows (rows are independent).
     feats: list[np.ndarray] = [np.zeros((0, 0))] * len(streams)
     by_config: dict[object, list[int]] = {}
@@ -802,10 +844,123 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
         for i, (p, state), w in zip(owner, results, warm):
             probs[i].append(p[w:])
             streams[i][0]._state = state      # the stream's last piece leaves its state
-        for i in idx:
-            p = probs[i]
-            out[i] = streams[i][0].frames_from(feats[i], p[0] if len(p) == 1 else np.concatenate(p))
+        got = [(streams[i][0], feats[i], p[0] if len(p) == 1 else np.concatenate(p)) for i, p in probs.items()]
+        for i, b in zip(probs, _frames_from_many(got)):
+            out[i] = b
     return out
+
+
+def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> list[FrameBlock]:
+    """[(stream, new feature frames, the model's output for them)] -> each stream's
+    :meth:`LipSync.frames_from`. Streams in the steady state of a live push (past their
+    first hops, as many new hops and hops waiting in the noise filter, the same settings)
+    take the decision and filter steps together when at least _MANY_LEVEL_STREAMS share them
+    (_finish_many); the others, and every stream's output frames, go one by one."""
+    out: list = [None] * len(items)
+    groups: dict[tuple, list[int]] = {}
+    for k, (ls, f, p) in enumerate(items):
+        n = len(p)
+        if (0 < n and n + len(ls._filter._pending) <= _QUEUE_HOPS and n == len(f) and ls._steps >= ls.model.info.delay_hops
+                and ls._peak_db is not None and ls.timeline.noise_filter and len(ls._hop_probs) == 1
+                and type(ls)._model_step is LipSync._model_step and type(ls)._finalize_hops is LipSync._finalize_hops):
+            key = (n, len(ls._filter._pending), len(ls._hop_probs[0]), ls.model.info.delay_hops, ls.mouth_set,
+                   ls._closed_gain, ls._closed_index, ls.timeline, ls.features_cfg.hop_ms)
+            groups.setdefault(key, []).append(k)
+    done = set()
+    for idx in groups.values():
+        if len(idx) >= _MANY_LEVEL_STREAMS:
+            _finish_many([items[k][0] for k in idx], [items[k][2] for k in idx])
+            done.update(idx)
+    for k, (ls, f, p) in enumerate(items):
+        out[k] = ls._emit_frames(None) if k in done else ls.frames_from(f, p)
+    return out
+
+
+def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
+    """:meth:`LipSync._model_step` then :meth:`LipSync._finalize_hops` (not final) of streams
+    that share their settings, each with n new model outputs, n hops to decide and L0 hops
+    waiting in the noise filter, on (streams, hops) arrays. The same operations as one stream's
+    calls on each row: matmul over a stack runs the product slice by slice (bit-equal to one
+    stream's), argmax, the filter's comparisons as integer arrays, and the mouth opening's
+    float64 steps with np.where for the conditionals."""
+    ls0, S = streams[0], len(streams)
+    n = len(probs[0])
+    # _model_step (every stream past its first d steps: no output is skipped).
+    levels, silent = [], []
+    for ls in streams:
+        ls._steps += n
+        levels.append(ls._level[:n])
+        silent.append(ls._silent[:n])
+        del ls._level[:n], ls._silent[:n]
+    P = np.stack(probs)                                                  # (S, n, joint)
+    canon = np.matmul(P, ls0._to_canon)
+    set_probs = canon if ls0._set_is_canon else np.matmul(P, ls0._to_set)
+    canon = canon.astype(np.float32)
+    if ls0._closed_gain != 1.0:
+        set_probs[:, :, ls0._closed_index] *= ls0._closed_gain
+    labels = set_probs.argmax(axis=2)                                    # (S, n)
+    if ls0.timeline.rest_on_silence:
+        labels[np.array(silent, dtype=bool)] = REST_CLASS
+    # _finalize_hops: the noise filter's loop, a hop at a time over every stream.
+    cfg, ci = ls0.timeline, ls0._closed_index
+    pend = np.concatenate([np.array([ls._filter._pending for ls in streams], dtype=np.int64).reshape(S, -1),
+                           labels], axis=1)                              # (S, L)
+    L = pend.shape[1]
+    k = max(0, L - cfg.filter_hops + 1)
+    cur = np.array([ls._filter._current for ls in streams], dtype=np.int64)
+    decided = np.empty((S, k), np.int64)
+    needs = (cfg.filter_hops, cfg.closed_filter_hops)
+    for i in range(k):
+        head = pend[:, i]
+        # held[j]: the j hops from i all equal head (so a run of at least j); a need past the
+        # known hops is not met (the stream's loop would count a shorter run).
+        held, run_ok = {0: np.ones(S, bool)}, np.ones(S, bool)
+        for j in range(1, max(max(needs), 0) + 1):
+            run_ok = run_ok & (pend[:, i + j - 1] == head) if i + j - 1 < L else np.zeros(S, bool)
+            held[j] = run_ok
+        met = np.where(head == ci, held[max(needs[1], 0)], held[max(needs[0], 0)])
+        cur = np.where((head != cur) & met, head, cur)
+        decided[:, i] = cur
+    for s, ls in enumerate(streams):
+        f = ls._filter
+        f._current = int(cur[s])
+        f._pending = pend[s, k:].tolist()
+    before = np.stack([ls._hop_probs[0] for ls in streams])              # (S, L0', classes)
+    probs_all = np.concatenate([before, canon], axis=1)
+    rows = [ls._hop_level + lv for ls, lv in zip(streams, levels)]
+    if not k:
+        for s, ls in enumerate(streams):
+            ls._hop_probs = [probs_all[s]]
+            ls._hop_level = rows[s]
+        return
+    # _intensity_few over every stream: (log-energy, room floor) of the k hops made final.
+    lv = np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2)
+    dbl = ls0._db_per_log
+    decay = PEAK_DECAY_DB_PER_S * ls0.features_cfg.hop_ms / 1000.0
+    peak = np.array([ls._peak_db for ls in streams], dtype=np.float64)
+    opening = np.empty((S, k))
+    for i in range(k):
+        db = lv[:, i, 0] * dbl
+        q = peak - decay
+        peak = np.where(q > db, q, db)
+        floor = lv[:, i, 1] * dbl
+        p = floor + VOICE_OVER_FLOOR_DB
+        p = np.where(peak >= p, peak, p)
+        bottom = floor + NOISE_MARGIN_DB
+        b = p - INTENSITY_RANGE_DB
+        bottom = np.where(b >= bottom, b, bottom)
+        x = (db - bottom) / (p - bottom)
+        x = np.where(x > 0.0, x, 0.0)
+        opening[:, i] = np.where(x < 1.0, x, 1.0)
+    opening = opening.astype(np.float32)
+    for s, ls in enumerate(streams):
+        ls._peak_db = float(peak[s])
+        ls._hop_probs = [probs_all[s, k:]]
+        ls._hop_level = rows[s][k:]
+        ls._final_labels = np.concatenate([ls._final_labels, decided[s]])
+        ls._final_probs = np.concatenate([ls._final_probs, probs_all[s, :k]])
+        ls._final_intensity = np.concatenate([ls._final_intensity, opening[s]])
+        ls._hops_final += k
 
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
