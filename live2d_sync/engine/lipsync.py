@@ -503,37 +503,42 @@ class LipSync:
 
     def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
         """Output frames whose hop is final (at the end: every remaining frame up to the total)."""
+        # _hop_of's int form written out (the same float64 arithmetic): a live push calls it a
+        # few times per stream.
+        fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
         if n_frames_total is None:
             # The first frame whose hop is not final yet: a closed-form guess, then the same
             # floor arithmetic as _hop_of decides the edge exactly.
-            k_end = max(self._frames_out, math.ceil(self._hops_final * self.features_cfg.hop_ms * self.fps / 1000 - 0.5))
-            while k_end > self._frames_out and self._hop_of(k_end - 1) >= self._hops_final:
+            k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
+            while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
                 k_end -= 1
-            while self._hop_of(k_end) < self._hops_final:
+            while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
                 k_end += 1
         else:
-            k_end = max(self._frames_out, n_frames_total)
-        k0 = self._frames_out
+            k_end = max(k0, n_frames_total)
         if k_end <= k0:
             return FrameBlock.empty(k0)
         # At the very end resampling can leave a frame centre just past the last hop.
         if k_end - k0 <= _QUEUE_HOPS:
-            # A live push's few frames: _hop_of's int form, the same float64 arithmetic.
-            last, start, hop_of = self._hops_final - 1, self._final_start, self._hop_of
-            rel = np.array([min(int(hop_of(k)), last) - start for k in range(k0, k_end)], dtype=np.int64)
+            last, start = hops_final - 1, self._final_start
+            rel_l = [min(int((k + 0.5) * 1000.0 / fps // hop_ms), last) - start for k in range(k0, k_end)]
+            # One frame (most live pushes): slices, not a gather; the blocks are read, never
+            # written, and the arrays they view are replaced, not changed.
+            rel = slice(rel_l[0], rel_l[0] + 1) if len(rel_l) == 1 else np.array(rel_l, dtype=np.int64)
         else:
             k = np.arange(k0, k_end)
-            rel = np.minimum(self._hop_of(k).astype(np.int64), self._hops_final - 1) - self._final_start
+            rel = np.minimum(self._hop_of(k).astype(np.int64), hops_final - 1) - self._final_start
         shown = self._final_labels[rel]
-        labels = self._hold.push(shown, shown == self._closed_index)
+        labels = shown if self._hold.hold <= 1 else self._hold.push(shown, shown == self._closed_index)
         block = FrameBlock(k0, labels, self._final_probs[rel], self._final_intensity[rel])
         self._frames_out = k_end
         # Keep only the hops later frames can still show.
-        drop = max(0, min(int(self._hop_of(k_end)), self._hops_final) - self._final_start)
-        self._final_labels = self._final_labels[drop:]
-        self._final_probs = self._final_probs[drop:]
-        self._final_intensity = self._final_intensity[drop:]
-        self._final_start += drop
+        drop = max(0, min(int((k_end + 0.5) * 1000.0 / fps // hop_ms), hops_final) - self._final_start)
+        if drop:
+            self._final_labels = self._final_labels[drop:]
+            self._final_probs = self._final_probs[drop:]
+            self._final_intensity = self._final_intensity[drop:]
+            self._final_start += drop
         return block
 
     # --- public ------------------------------------------------------------------------------
@@ -670,7 +675,7 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
         for r, a in enumerate(active):
             outs[a[0]].append(probs[r])
             a[1] += steps
-            a[2], a[3] = h[:, r:r + 1].copy(), c[:, r:r + 1].copy()
+            a[2], a[3] = h[:, r:r + 1], c[:, r:r + 1]   # views: a state is only read (concatenated) later
             if a[1] < len(rows[a[0]][0]):
                 still.append(a)
             else:
