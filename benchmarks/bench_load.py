@@ -261,7 +261,8 @@ def main(argv=None) -> int:
         ok = r["p95"] <= TARGET_P95_MS and r["lost"] == 0 and r["errors"] == 0
         r["server_ms_per_stream_s"] = 1000.0 * r["server_cpu_s"] / (n * args.seconds)
         loop_ms = 1000.0 * r["loop_cpu_s"] / (n * args.seconds) if "loop_cpu_s" in r else None
-        kids_ms = 1000.0 * r["children_cpu_s"] / (n * args.seconds) if "children_cpu_s" in r else None
+        kids_ms = 1000.0 * r["children_cpu_s"] / (n * args.seconds) \
+            if "children_cpu_s" in r and args.engine != "thread" else None
         r["ok"] = ok
         r["loadavg"] = os.getloadavg()
         rows.append(r)

@@ -46,7 +46,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    help="with --engine process: a new stream goes to the first engine process holding "
                         "fewer than N (default 48), else to the emptiest; 1 spreads streams evenly from the first")
     p.add_argument("--round-ms", type=float, default=None, metavar="MS",
-                   help="under load, start an engine round at most every MS ms (default 30): longer "
+                   help="under load, start an engine round at most every MS ms (default 40): longer "
                         "rounds cost less CPU per stream and add up to that much wait")
     p.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default="asyncio",
                    help="event loop: asyncio's, uvloop (pip install uvloop), or auto (uvloop when installed)")

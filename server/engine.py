@@ -400,10 +400,8 @@ class EngineWorker:
     # Rounds start at most every ROUND_PERIOD_MS once a round carries FULL_PACE_STREAMS streams
     # (proportionally less for fewer, so a lone stream waits ~2 ms): the engine's cost is
     # mostly per push, so under load each push carries this much audio at least, for a bounded
-    # wait. 30 ms rather than 40 carries 160 streams on 2 cores instead of 140 (a round's wait
-    # plus its length is what holds p95 under 150 ms there), for 15 % more CPU per stream at 40
-    # streams (docs/performance.md, Load).
-    ROUND_PERIOD_MS = 30.0
+    # wait (docs/performance.md, Load; 30 ms trims p95 by about 10 ms for 15 % more CPU).
+    ROUND_PERIOD_MS = 40.0
     FULL_PACE_STREAMS = 16
 
     def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None,
