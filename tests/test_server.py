@@ -675,16 +675,22 @@ def test_process_engine_refusal_and_disconnect(srv_process):
     assert [as_export_entry(e) for e in visemes(events)] == expected_frames()
 
 
-def test_concurrent_streams_batched_exactly(srv):
-    """Streams pushed together in one engine round (batched LSTM steps) each get exactly their export frames."""
+def test_concurrent_streams_batched_exactly(srv, monkeypatch):
+    """Streams pushed together in one engine round (batched LSTM steps, and a dozen of them on
+    arrays of every stream) each get exactly their export frames."""
+    from live2d_sync.engine import lipsync
     rate, chunks = pcm16_chunks(CLIP)
     rate2, chunks2 = pcm16_chunks(CLIP2)
+    together = []
+    real = lipsync._finish_many
+    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: together.append(len(s)) or real(s, p))
 
     async def go():
         return await asyncio.gather(*(publish(f"{srv.ws_url}/v1/stream?room=batch{i}",
                                               {"type": "hello", "sample_rate": rate if i % 2 else rate2},
-                                              chunks if i % 2 else chunks2) for i in range(6)))
+                                              chunks if i % 2 else chunks2, paced_s=0.005) for i in range(12)))
     results = run(go())
+    assert together and max(together) >= 8
     want = {True: expected_frames(), False: expected_frames(CLIP2)}
     for i, (_, events) in enumerate(results):
         assert [as_export_entry(e) for e in visemes(events)] == want[bool(i % 2)]
