@@ -121,13 +121,17 @@ def test_batched_streams_equal_their_own_pushes(speech_16k):
         assert [f.to_dict() for f in got[i]] == [f.to_dict() for f in solo[i]]
 
 
-def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16k):
+@pytest.mark.parametrize("refresh_hops", [None, 250])
+def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16k, monkeypatch, refresh_hops):
     """A server round of a dozen streams (their voice levels read, and their mouths decided and
     filtered, together as arrays) gives
     every stream exactly the blocks its own pushes give, through pauses, from the first hop,
-    and when a stream leaves the batch for a push of another size and comes back."""
+    and when a stream leaves the batch for a push of another size and comes back; with the
+    state refreshed every 2.5 s too (``refresh_hops``), so refreshes fall inside rounds."""
     from live2d_sync.engine import lipsync
     from live2d_sync.engine.lipsync import push_many_blocks
+    if refresh_hops:
+        monkeypatch.setattr(lipsync, "REFRESH_HOPS", refresh_hops)
 
     audio = np.concatenate([_with_pauses(speech_16k), speech_16k])
     offsets = [0, 640, 3000, 9000, 16000, 20000, 31000, 40000, 47000, 52000, 60000, 64000]

@@ -787,6 +787,40 @@ def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarra
     return [w if w is not None else ls.windows_for(x) for w, (ls, x) in zip(out, streams)]
 
 
+def _pieces_many(streams: list["LipSync"], reads: list) -> list[list[tuple[np.ndarray, bool, int]] | None]:
+    """:meth:`LipSync._pieces` of the streams whose level was read together (``reads[i]`` not
+    None), for those whose push neither resets nor refreshes the LSTM state (one piece that goes
+    on from the state): the silent-run count of :meth:`LipSync._reset_points` a hop at a time
+    over every stream. None where the stream cuts its own pieces (a pause reset or a refresh
+    falls in this push, or fewer than _MANY_LEVEL_STREAMS share the group)."""
+    out: list = [None] * len(streams)
+    groups: dict[tuple, list[int]] = {}
+    for i, (ls, r) in enumerate(zip(streams, reads)):
+        if r is not None and type(ls)._pieces is LipSync._pieces and type(ls)._cuts is LipSync._cuts:
+            groups.setdefault((len(r[0]), ls._reset_hops), []).append(i)
+    for (n, reset), idx in groups.items():
+        if len(idx) < _MANY_LEVEL_STREAMS:
+            continue
+        silent = np.stack([reads[i][1] for i in idx])                      # (S, n)
+        run = np.array([streams[i]._quiet_run for i in idx], dtype=np.int64)
+        cuts = np.array([REFRESH_HOPS - streams[i]._since_reset < n for i in idx])   # a refresh falls here
+        for j in range(n):
+            cuts |= run == reset
+            run = np.where(silent[:, j], run + 1, 0)
+        for s, i in enumerate(idx):
+            if cuts[s]:
+                continue
+            ls, f = streams[i], reads[i][0]
+            ls._quiet_run = int(run[s])
+            ls._since_reset += n
+            ls._warm_parts.append(f)
+            ls._warm_len += n
+            if ls._warm_len >= 4 * WARMUP_HOPS:
+                ls._warm_tail()
+            out[i] = [(f, False, 0)]
+    return out
+
+
 def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """For each stream, its new frames' :meth:`LipSync._read_level` when a group of at least
     _MANY_LEVEL_STREAMS streams with the same settings and frame count read it together, else
@@ -835,11 +869,12 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
     for i, (ls, _) in enumerate(streams):
         by_model.setdefault(id(ls.model), []).append(i)
     reads = _read_levels([ls for ls, _ in streams], feats)
+    cut = _pieces_many([ls for ls, _ in streams], reads)
     for idx in by_model.values():
         # Every stream's pieces (cut at its pauses) are rows of one batched run.
         rows, owner, warm = [], [], []
         for i in idx:
-            pieces = streams[i][0]._pieces(feats[i], reads[i])
+            pieces = cut[i] if cut[i] is not None else streams[i][0]._pieces(feats[i], reads[i])
             rows += streams[i][0]._piece_rows(pieces)
             owner += [i] * len(pieces)
             warm += [w for _, _, w in pieces]
