@@ -756,10 +756,13 @@ def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarra
         fs = ls._features
         if (type(x) is np.ndarray and x.dtype == np.float32 and x.ndim == 1 and len(x) and ls._same_rate
                 and not ls._finished and not fs.finished and type(ls).windows_for is LipSync.windows_for):
-            groups.setdefault((len(x), len(fs._buf), fs.cfg), []).append(i)
-    for (m, kept, cfg), idx in groups.items():
+            # Settings by identity: hashing a frozen dataclass per stream costs more than the
+            # grouping saves, and a server's streams share their model's settings object.
+            groups.setdefault((len(x), len(fs._buf), id(fs.cfg)), []).append(i)
+    for (m, kept, _), idx in groups.items():
         if len(idx) < _MANY_LEVEL_STREAMS:
             continue
+        cfg = streams[idx[0]][0]._features.cfg
         x = np.stack([streams[i][1] for i in idx])                        # (S, m) float32
         if not np.isfinite(x).all():
             continue                                                      # each says which of them is bad
@@ -829,7 +832,7 @@ def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tupl
     groups: dict[tuple, list[int]] = {}
     for i, (ls, f) in enumerate(zip(streams, feats)):
         if 0 < len(f) <= _QUEUE_HOPS and type(ls)._read_level is LipSync._read_level:
-            groups.setdefault((len(f), ls.timeline, ls.features_cfg, ls._voice.window_hops), []).append(i)
+            groups.setdefault((len(f), id(ls.timeline), id(ls.features_cfg), ls._voice.window_hops), []).append(i)
     for idx in groups.values():
         if len(idx) >= _MANY_LEVEL_STREAMS:
             for i, r in zip(idx, _read_level_many([streams[i] for i in idx], [feats[i] for i in idx])):
@@ -852,7 +855,7 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
     feats: list[np.ndarray] = [np.zeros((0, 0))] * len(streams)
     by_config: dict[object, list[int]] = {}
     for i, (ls, _) in enumerate(streams):
-        by_config.setdefault(ls.features_cfg, []).append(i)
+        by_config.setdefault(id(ls.features_cfg), []).append(i)
     for idx in by_config.values():
         fs = streams[idx[0]][0]._features
         static = fs.static_features(np.concatenate([windows[i] for i in idx]))
@@ -904,7 +907,7 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
                 and ls._peak_db is not None and ls.timeline.noise_filter and len(ls._hop_probs) == 1
                 and type(ls)._model_step is LipSync._model_step and type(ls)._finalize_hops is LipSync._finalize_hops):
             key = (n, len(ls._filter._pending), len(ls._hop_probs[0]), ls.model.info.delay_hops, ls.mouth_set,
-                   ls._closed_gain, ls._closed_index, ls.timeline, ls.features_cfg.hop_ms)
+                   ls._closed_gain, ls._closed_index, id(ls.timeline), ls.features_cfg.hop_ms)
             groups.setdefault(key, []).append(k)
     done = set()
     for idx in groups.values():
@@ -961,10 +964,8 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
         met = np.where(head == ci, held[max(needs[1], 0)], held[max(needs[0], 0)])
         cur = np.where((head != cur) & met, head, cur)
         decided[:, i] = cur
-    for s, ls in enumerate(streams):
-        f = ls._filter
-        f._current = int(cur[s])
-        f._pending = pend[s, k:].tolist()
+    for ls, c, rest in zip(streams, cur.tolist(), pend[:, k:].tolist()):
+        ls._filter._current, ls._filter._pending = c, rest
     before = np.stack([ls._hop_probs[0] for ls in streams])              # (S, L0', classes)
     probs_all = np.concatenate([before, canon], axis=1)
     rows = [ls._hop_level + lv for ls, lv in zip(streams, levels)]
@@ -993,8 +994,8 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
         x = np.where(x > 0.0, x, 0.0)
         opening[:, i] = np.where(x < 1.0, x, 1.0)
     opening = opening.astype(np.float32)
-    for s, ls in enumerate(streams):
-        ls._peak_db = float(peak[s])
+    for s, (ls, pk) in enumerate(zip(streams, peak.tolist())):
+        ls._peak_db = pk
         ls._hop_probs = [probs_all[s, k:]]
         ls._hop_level = rows[s][k:]
         ls._final_labels = np.concatenate([ls._final_labels, decided[s]])
