@@ -33,9 +33,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-watchers", type=int, default=None, help="watchers and OBS viewers per room")
     p.add_argument("--max-speed", type=float, default=None, metavar="X",
                    help="how many times real time a publisher may stream after a 5 s burst (default 8)")
-    # The default is the mode that carried the most streams in benchmarks/bench_load.py
-    # (2026-12-22, 2 cores: one engine process per core held p95 <= 150 ms at 140 streams, the
-    # thread engine at 110; docs/performance.md, Load).
+    # The default is the mode that carried the most streams in benchmarks/bench_load.py (2
+    # cores: one engine process per core held p95 <= 150 ms at 140 and sometimes 160, the
+    # thread engine at most 140; docs/performance.md, Load).
     p.add_argument("--engine", choices=["thread", "process"], default="process",
                    help="run the engine in child processes (default: it carries the most streams) or in a "
                         "thread of the server (less CPU per stream at light load, 130 MB less memory)")
