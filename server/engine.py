@@ -296,17 +296,17 @@ class ProcessBackend:
         sid = next(self._ids)
         with self._lock:
             k = child if child is not None else self._place()
-            child = self._children[k]
-            child.ensure()
+            holder = self._children[k]
+            holder.ensure()
             try:
-                child.conn.send(("new", sid, sample_rate, fps, mouth_set, model))
-                lookahead, exc = child.conn.recv()
+                holder.conn.send(("new", sid, sample_rate, fps, mouth_set, model))
+                lookahead, exc = holder.conn.recv()
             except (EOFError, OSError, BrokenPipeError) as e:
-                raise child.died(e) from None
+                raise holder.died(e) from None
             if exc is not None:
                 raise exc
-            child.streams.add(sid)
-        return RemoteStream(sid, sample_rate, lookahead, k, child.generation)
+            holder.streams.add(sid)
+        return RemoteStream(sid, sample_rate, lookahead, k, holder.generation)
 
     def _place(self) -> int:
         held = [len(c.streams) for c in self._children]

@@ -150,21 +150,18 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
     pos = list(offsets)
     calls, finished = [], []
     real, real_finish = lipsync._read_level_many, lipsync._finish_many
-    lipsync._read_level_many = lambda s, f: calls.append(len(s)) or real(s, f)
-    lipsync._finish_many = lambda s, p: finished.append(len(s)) or real_finish(s, p)
-    try:
-        for sizes in plan:
-            chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
-            got = push_many_blocks(list(zip(many, chunks)))
-            for ls, x, g in zip(solo, chunks, got):
-                want = ls.push_block(x)
-                assert g.start == want.start
-                assert np.array_equal(g.viseme, want.viseme)
-                assert np.array_equal(g.probabilities, want.probabilities)
-                assert np.array_equal(g.intensity, want.intensity)
-            pos = [p + n for p, n in zip(pos, sizes)]
-    finally:
-        lipsync._read_level_many, lipsync._finish_many = real, real_finish
+    monkeypatch.setattr(lipsync, "_read_level_many", lambda s, f: calls.append(len(s)) or real(s, f))
+    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: finished.append(len(s)) or real_finish(s, p))
+    for sizes in plan:
+        chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
+        got = push_many_blocks(list(zip(many, chunks)))
+        for ls, x, g in zip(solo, chunks, got):
+            want = ls.push_block(x)
+            assert g.start == want.start
+            assert np.array_equal(g.viseme, want.viseme)
+            assert np.array_equal(g.probabilities, want.probabilities)
+            assert np.array_equal(g.intensity, want.intensity)
+        pos = [p + n for p, n in zip(pos, sizes)]
     assert calls and max(calls) == len(offsets) and min(calls) < len(offsets)
     assert finished and max(finished) == len(offsets) and min(finished) < len(offsets)
     for a, b in zip(many, solo):

@@ -406,6 +406,29 @@ class FeatureStream:
         return out
 
 
+def push_windows_many(streams: list[FeatureStream], samples: np.ndarray) -> np.ndarray:
+    """:meth:`FeatureStream.push_windows` of streams with the same settings and as many samples
+    buffered, each given its row of (S, m) float32 ``samples`` (m > 0) -> (S, windows, win)
+    read-only views, the same float64 pre-emphasis on each row as its own call."""
+    cfg, S, m = streams[0].cfg, samples.shape[0], samples.shape[1]
+    kept = len(streams[0]._buf)
+    buf = np.empty((S, kept + m))
+    buf[:, :kept] = np.stack([fs._buf for fs in streams])
+    emph = buf[:, kept:]
+    emph[:, 0] = samples[:, 0].astype(np.float64) - cfg.preemphasis * np.array([fs._prev for fs in streams])
+    np.multiply(samples[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
+    np.subtract(samples[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
+    n_new = max(0, (kept + m - cfg.win) // cfg.hop + 1)
+    for fs, row, last in zip(streams, buf, samples[:, -1].tolist()):
+        fs._prev = last
+        fs._samples_in += m
+        fs._buf = row[n_new * cfg.hop:]
+        fs._static_done += n_new
+    return np.lib.stride_tricks.as_strided(buf, shape=(S, n_new, cfg.win),
+                                           strides=(buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize),
+                                           writeable=False)
+
+
 def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray]) -> list[np.ndarray]:
     """:meth:`FeatureStream.push_static` of many streams (a server's round): the delta
     arithmetic of the streams with the same number of new frames runs once on all their rows

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
-from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, push_static_many
+from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, push_static_many, push_windows_many
 from .model import VisemeModel, load_model
 from .timeline import (_QUEUE_HOPS, DB_PER_LOG, REST_CLASS, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence,
                        TimelineConfig, VoiceLevel, silence_level, voice_heard)
@@ -77,14 +77,32 @@ def match_voice_level(feats: np.ndarray, peak: np.ndarray, floor: np.ndarray, cf
     as it is. With mean normalisation (``cmn_ms``) c0 no longer carries the level, and only the
     log-energy moves.
     """
+    gain = _level_gain(peak, floor, cfg)
+    if not np.count_nonzero(gain):
+        return feats
+    return _add_level_gain(feats, gain, cfg)
+
+
+def _level_gain(peak: np.ndarray, floor: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """:func:`match_voice_level`'s gain for each hop's window (any shape), float64."""
     # In the log-energy column's units (the log of a window's summed squares), so the work per
     # call is a handful of array operations: a live push of 2 hops pays for each.
     target = (VOICE_LEVEL_DBFS + 10.0 * math.log10(cfg.win)) / DB_PER_LOG
     gain = np.minimum(np.maximum(target - peak, -MAX_CUT_DB / DB_PER_LOG), MAX_LIFT_DB / DB_PER_LOG)
     gain[~voice_heard(peak, floor)] = 0.0
-    if not np.count_nonzero(gain):
-        return feats
-    return _add_level_gain(feats, gain, cfg)
+    return gain
+
+
+def _mouth_opening(db: np.ndarray, peak: np.ndarray, floor_db: np.ndarray) -> np.ndarray:
+    """Hops' level, their decaying recent peak and the room's floor, in dB (any shape, the
+    same) -> the mouth opening, 0..1, float32 (LipSync._intensity, every stream of a round)."""
+    # The peak never counts as lower than a voice over the room (VOICE_OVER_FLOOR_DB), so in
+    # a long pause the decaying peak cannot sink to the room's level and let noise alone
+    # open the mouth.
+    peak = np.maximum(peak, floor_db + VOICE_OVER_FLOOR_DB)
+    # Fully shut at the range's bottom or just over the room's noise, whichever is higher.
+    bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor_db + NOISE_MARGIN_DB)
+    return np.clip((db - bottom) / (peak - bottom), 0.0, 1.0).astype(np.float32)
 
 
 def _add_level_gain(feats: np.ndarray, gain, cfg: FeatureConfig) -> np.ndarray:
@@ -458,14 +476,7 @@ class LipSync:
         else:
             peaks = list(itertools.accumulate(db.tolist(), step, initial=self._peak_db))[1:]
         self._peak_db = peaks[-1]
-        floor = level[:, 1] * DB_PER_LOG
-        # The peak never counts as lower than a voice over the room (VOICE_OVER_FLOOR_DB), so in
-        # a long pause the decaying peak cannot sink to the room's level and let noise alone
-        # open the mouth.
-        peak = np.maximum(np.array(peaks), floor + VOICE_OVER_FLOOR_DB)
-        # Fully shut at the range's bottom or just over the room's noise, whichever is higher.
-        bottom = np.maximum(peak - INTENSITY_RANGE_DB, floor + NOISE_MARGIN_DB)
-        return np.clip((db - bottom) / (peak - bottom), 0.0, 1.0).astype(np.float32)
+        return _mouth_opening(db, np.array(peaks), level[:, 1] * DB_PER_LOG)
 
     def _intensity_few(self, level: list) -> np.ndarray:
         """:meth:`_intensity` for a live push's few hops: the same float64 arithmetic, hop by
@@ -685,54 +696,26 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
             for o, st in zip(outs, final)]
 
 
-# A round's streams with as many new hops read their level together (_read_level_many) when at
-# least this many share their settings; fewer take the per-stream way, which needs no arrays
-# gathered (see docs/experiments.md, batched level reading).
-_MANY_LEVEL_STREAMS = 8
+# A round's streams in the same steady state take a stage together as arrays (_windows_many,
+# _read_levels, _pieces_many, _frames_from_many) when at least this many share it; fewer take
+# the per-stream way, which gathers no arrays (docs/experiments.md, a round's streams as arrays).
+_MANY_STREAMS = 8
 
 
 def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
     """:meth:`LipSync._read_level` of streams sharing their settings, each with the same
-    number n (<= _QUEUE_HOPS) of new frames, done on (streams, n) arrays: the same float64
-    arithmetic (comparisons, one subtraction, np.minimum and np.maximum, which Python floats
-    give too), so every stream gets exactly its own call's values and state."""
-    ls0, n = streams[0], len(feats[0])
-    w = ls0._voice.window_hops
+    number n (<= _QUEUE_HOPS) of new frames, done on (streams, n) arrays with the array path's
+    own functions (:meth:`VoiceLevel.push_many`, :func:`silence_level`, :func:`_level_gain`),
+    so every stream gets exactly its own call's values and state."""
+    ls0 = streams[0]
     frames = np.stack(feats)                                                                # (S, n, dim)
     energy = frames[:, :, LOG_ENERGY_INDEX].astype(np.float64)                              # (S, n)
-    x = np.concatenate([np.stack([ls._voice._history() for ls in streams]), energy], axis=1)   # (S, w - 1 + n)
-    # The window of new hop j is x[:, j:j + w]: all n share x[:, n - 1:w]; the rest is a
-    # running max (min) from the left edge's side and from the right's. NaN (no hop yet) counts
-    # as no value, as in VoiceLevel.
-    core_hi, core_lo = np.fmax.reduce(x[:, n - 1:w], axis=1), np.fmin.reduce(x[:, n - 1:w], axis=1)
-    left, right = x[:, :n - 1][:, ::-1], x[:, w:]
-    peak = np.empty((len(streams), n))
-    floor = np.empty((len(streams), n))
-    peak[:, 0], floor[:, 0] = core_hi, core_lo
-    if n > 1:
-        lh = np.fmax.accumulate(left, axis=1)[:, ::-1]     # lh[:, j] = max x[:, j:n - 1]
-        ll = np.fmin.accumulate(left, axis=1)[:, ::-1]
-        rh, rl = np.fmax.accumulate(right, axis=1), np.fmin.accumulate(right, axis=1)  # x[:, w:w + j + 1]
-        peak[:, 0] = np.fmax(core_hi, lh[:, 0])
-        floor[:, 0] = np.fmin(core_lo, ll[:, 0])
-        for j in range(1, n):
-            hi, lo = np.fmax(core_hi, rh[:, j - 1]), np.fmin(core_lo, rl[:, j - 1])
-            if j < n - 1:
-                hi, lo = np.fmax(hi, lh[:, j]), np.fmin(lo, ll[:, j])
-            peak[:, j], floor[:, j] = hi, lo
-    for i, ls in enumerate(streams):
-        v = ls._voice
-        v._hist = x[i, n:]
-        v._seen += n
-        v._queues_current = False
-    voice = peak - floor >= ls0._voice_over
-    fixed, below = ls0._fixed_silence, ls0._below_voice
-    level = np.full(peak.shape, fixed) if below is None else np.where(voice, np.minimum(peak - below, fixed), fixed)
-    silent = energy < level
+    peak, floor = VoiceLevel.push_many([ls._voice for ls in streams], energy)
+    silent = energy < silence_level(peak, floor, ls0.timeline)
     rows, silent_rows = np.stack([energy, floor], axis=2).tolist(), silent.tolist()
     lifted = feats
     if ls0.timeline.match_voice_level:
-        gains = np.where(voice, np.minimum(np.maximum(ls0._target - peak, ls0._max_cut), ls0._max_lift), 0.0)
+        gains = _level_gain(peak, floor, ls0.features_cfg)
         lift = np.count_nonzero(gains, axis=1).tolist()
         if any(lift):
             # _add_level_gain on every stream at once; a stream with no gain keeps its frames.
@@ -748,7 +731,7 @@ def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[
 def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarray]:
     """Each stream's :meth:`LipSync.windows_for` of its audio. Streams at the model's rate,
     given float32 blocks of one length with as many samples carried over, buffer and
-    pre-emphasise theirs as one (streams, samples) array when at least _MANY_LEVEL_STREAMS
+    pre-emphasise theirs as one (streams, samples) array when at least _MANY_STREAMS
     share that: the same float64 operations on each row."""
     out: list = [None] * len(streams)
     groups: dict[tuple, list[int]] = {}
@@ -759,34 +742,18 @@ def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarra
             # Settings by identity: hashing a frozen dataclass per stream costs more than the
             # grouping saves, and a server's streams share their model's settings object.
             groups.setdefault((len(x), len(fs._buf), id(fs.cfg)), []).append(i)
-    for (m, kept, _), idx in groups.items():
-        if len(idx) < _MANY_LEVEL_STREAMS:
+    for (m, _, _), idx in groups.items():
+        if len(idx) < _MANY_STREAMS:
             continue
-        cfg = streams[idx[0]][0]._features.cfg
         x = np.stack([streams[i][1] for i in idx])                        # (S, m) float32
         if not np.isfinite(x).all():
             continue                                                      # each says which of them is bad
-        fss = [streams[i][0]._features for i in idx]
-        buf = np.empty((len(idx), kept + m))
-        buf[:, :kept] = np.stack([fs._buf for fs in fss])
-        emph = buf[:, kept:]
-        emph[:, 0] = x[:, 0].astype(np.float64) - cfg.preemphasis * np.array([fs._prev for fs in fss])
-        np.multiply(x[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
-        np.subtract(x[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
-        n_new = max(0, (kept + m - cfg.win) // cfg.hop + 1)
-        views = np.lib.stride_tricks.as_strided(buf, shape=(len(idx), n_new, cfg.win),
-                                                strides=(buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize),
-                                                writeable=False)
-        last = x[:, -1].tolist()
-        for s, (i, fs) in enumerate(zip(idx, fss)):
+        views = push_windows_many([streams[i][0]._features for i in idx], x)
+        for i, v in zip(idx, views):
             ls = streams[i][0]
             ls._samples_in += m
             ls._samples_model += m
-            fs._prev = last[s]
-            fs._samples_in += m
-            fs._buf = buf[s, n_new * cfg.hop:]
-            fs._static_done += n_new
-            out[i] = views[s]
+            out[i] = v
     return [w if w is not None else ls.windows_for(x) for w, (ls, x) in zip(out, streams)]
 
 
@@ -795,14 +762,14 @@ def _pieces_many(streams: list["LipSync"], reads: list) -> list[list[tuple[np.nd
     None), for those whose push neither resets nor refreshes the LSTM state (one piece that goes
     on from the state): the silent-run count of :meth:`LipSync._reset_points` a hop at a time
     over every stream. None where the stream cuts its own pieces (a pause reset or a refresh
-    falls in this push, or fewer than _MANY_LEVEL_STREAMS share the group)."""
+    falls in this push, or fewer than _MANY_STREAMS share the group)."""
     out: list = [None] * len(streams)
     groups: dict[tuple, list[int]] = {}
     for i, (ls, r) in enumerate(zip(streams, reads)):
         if r is not None and type(ls)._pieces is LipSync._pieces and type(ls)._cuts is LipSync._cuts:
             groups.setdefault((len(r[0]), ls._reset_hops), []).append(i)
     for (n, reset), idx in groups.items():
-        if len(idx) < _MANY_LEVEL_STREAMS:
+        if len(idx) < _MANY_STREAMS:
             continue
         silent = np.stack([reads[i][1] for i in idx])                      # (S, n)
         run = np.array([streams[i]._quiet_run for i in idx], dtype=np.int64)
@@ -826,7 +793,7 @@ def _pieces_many(streams: list["LipSync"], reads: list) -> list[list[tuple[np.nd
 
 def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray] | None]:
     """For each stream, its new frames' :meth:`LipSync._read_level` when a group of at least
-    _MANY_LEVEL_STREAMS streams with the same settings and frame count read it together, else
+    _MANY_STREAMS streams with the same settings and frame count read it together, else
     None (the stream reads its own)."""
     out: list = [None] * len(streams)
     groups: dict[tuple, list[int]] = {}
@@ -834,7 +801,7 @@ def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tupl
         if 0 < len(f) <= _QUEUE_HOPS and type(ls)._read_level is LipSync._read_level:
             groups.setdefault((len(f), id(ls.timeline), id(ls.features_cfg), ls._voice.window_hops), []).append(i)
     for idx in groups.values():
-        if len(idx) >= _MANY_LEVEL_STREAMS:
+        if len(idx) >= _MANY_STREAMS:
             for i, r in zip(idx, _read_level_many([streams[i] for i in idx], [feats[i] for i in idx])):
                 out[i] = r
     return out
@@ -897,7 +864,7 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
     """[(stream, new feature frames, the model's output for them)] -> each stream's
     :meth:`LipSync.frames_from`. Streams in the steady state of a live push (past their
     first hops, as many new hops and hops waiting in the noise filter, the same settings)
-    take the decision and filter steps together when at least _MANY_LEVEL_STREAMS share them
+    take the decision and filter steps together when at least _MANY_STREAMS share them
     (_finish_many); the others, and every stream's output frames, go one by one."""
     out: list = [None] * len(items)
     groups: dict[tuple, list[int]] = {}
@@ -911,7 +878,7 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
             groups.setdefault(key, []).append(k)
     done = set()
     for idx in groups.values():
-        if len(idx) >= _MANY_LEVEL_STREAMS:
+        if len(idx) >= _MANY_STREAMS:
             _finish_many([items[k][0] for k in idx], [items[k][2] for k in idx])
             done.update(idx)
     for k, (ls, f, p) in enumerate(items):
@@ -924,10 +891,9 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
     that share their settings, each with n new model outputs, n hops to decide and L0 hops
     waiting in the noise filter, on (streams, hops) arrays. The same operations as one stream's
     calls on each row: matmul over a stack runs the product slice by slice (bit-equal to one
-    stream's), argmax, the filter's comparisons as integer arrays, and the mouth opening's
-    float64 steps with np.where for the conditionals."""
-    ls0, S = streams[0], len(streams)
-    n = len(probs[0])
+    stream's), argmax, :meth:`NoiseFilter.push_many`, and the peak's decay with np.where for
+    the conditionals before :func:`_mouth_opening`."""
+    ls0, n = streams[0], len(probs[0])
     # _model_step (every stream past its first d steps: no output is skipped).
     levels, silent = [], []
     for ls in streams:
@@ -944,28 +910,9 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
     labels = set_probs.argmax(axis=2)                                    # (S, n)
     if ls0.timeline.rest_on_silence:
         labels[np.array(silent, dtype=bool)] = REST_CLASS
-    # _finalize_hops: the noise filter's loop, a hop at a time over every stream.
-    cfg, ci = ls0.timeline, ls0._closed_index
-    pend = np.concatenate([np.array([ls._filter._pending for ls in streams], dtype=np.int64).reshape(S, -1),
-                           labels], axis=1)                              # (S, L)
-    L = pend.shape[1]
-    k = max(0, L - cfg.filter_hops + 1)
-    cur = np.array([ls._filter._current for ls in streams], dtype=np.int64)
-    decided = np.empty((S, k), np.int64)
-    needs = (cfg.filter_hops, cfg.closed_filter_hops)
-    for i in range(k):
-        head = pend[:, i]
-        # held[j]: the j hops from i all equal head (so a run of at least j); a need past the
-        # known hops is not met (the stream's loop would count a shorter run).
-        held, run_ok = {0: np.ones(S, bool)}, np.ones(S, bool)
-        for j in range(1, max(max(needs), 0) + 1):
-            run_ok = run_ok & (pend[:, i + j - 1] == head) if i + j - 1 < L else np.zeros(S, bool)
-            held[j] = run_ok
-        met = np.where(head == ci, held[max(needs[1], 0)], held[max(needs[0], 0)])
-        cur = np.where((head != cur) & met, head, cur)
-        decided[:, i] = cur
-    for ls, c, rest in zip(streams, cur.tolist(), pend[:, k:].tolist()):
-        ls._filter._current, ls._filter._pending = c, rest
+    # _finalize_hops: the noise filter, then the mouth opening of the hops it made final.
+    decided = NoiseFilter.push_many([ls._filter for ls in streams], labels)     # (S, k)
+    S, k = decided.shape
     before = np.stack([ls._hop_probs[0] for ls in streams])              # (S, L0', classes)
     probs_all = np.concatenate([before, canon], axis=1)
     rows = [ls._hop_level + lv for ls, lv in zip(streams, levels)]
@@ -974,26 +921,17 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
             ls._hop_probs = [probs_all[s]]
             ls._hop_level = rows[s]
         return
-    # _intensity_few over every stream: (log-energy, room floor) of the k hops made final.
+    # _intensity_few over every stream: the peak's decay a hop at a time, then the opening.
     lv = np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2)
-    dbl = ls0._db_per_log
+    db, floor = lv[:, :, 0] * DB_PER_LOG, lv[:, :, 1] * DB_PER_LOG
     decay = PEAK_DECAY_DB_PER_S * ls0.features_cfg.hop_ms / 1000.0
     peak = np.array([ls._peak_db for ls in streams], dtype=np.float64)
-    opening = np.empty((S, k))
+    peaks = np.empty((S, k))
     for i in range(k):
-        db = lv[:, i, 0] * dbl
         q = peak - decay
-        peak = np.where(q > db, q, db)
-        floor = lv[:, i, 1] * dbl
-        p = floor + VOICE_OVER_FLOOR_DB
-        p = np.where(peak >= p, peak, p)
-        bottom = floor + NOISE_MARGIN_DB
-        b = p - INTENSITY_RANGE_DB
-        bottom = np.where(b >= bottom, b, bottom)
-        x = (db - bottom) / (p - bottom)
-        x = np.where(x > 0.0, x, 0.0)
-        opening[:, i] = np.where(x < 1.0, x, 1.0)
-    opening = opening.astype(np.float32)
+        peak = np.where(q > db[:, i], q, db[:, i])
+        peaks[:, i] = peak
+    opening = _mouth_opening(db, peaks, floor)
     for s, (ls, pk) in enumerate(zip(streams, peak.tolist())):
         ls._peak_db = pk
         ls._hop_probs = [probs_all[s, k:]]

@@ -183,6 +183,37 @@ class VoiceLevel:
             self._history()
         return pairs
 
+    @staticmethod
+    def push_many(levels: list["VoiceLevel"], log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each of ``levels`` (the same window) pushed its row of (S, n) float64 ``log_energy``
+        -> (peak (S, n), floor (S, n)), the values and state each one's own call gives (only
+        comparisons). The (S, w - 1 + n) history is reduced once over the part every new hop's
+        window shares (window_extremes' block passes cost far more on many short rows)."""
+        w = levels[0].window_hops
+        S, n = log_energy.shape
+        x = np.concatenate([np.stack([v._history() for v in levels]), log_energy], axis=1)
+        # The window of new hop j is x[:, j:j + w]: all n share x[:, n - 1:w]; the rest is a
+        # running max (min) from the left edge's side and from the right's.
+        core_hi, core_lo = np.fmax.reduce(x[:, n - 1:w], axis=1), np.fmin.reduce(x[:, n - 1:w], axis=1)
+        peak, floor = np.empty((S, n)), np.empty((S, n))
+        peak[:, 0], floor[:, 0] = core_hi, core_lo
+        if n > 1:
+            left, right = x[:, :n - 1][:, ::-1], x[:, w:]
+            lh = np.fmax.accumulate(left, axis=1)[:, ::-1]     # lh[:, j] = max x[:, j:n - 1]
+            ll = np.fmin.accumulate(left, axis=1)[:, ::-1]
+            rh, rl = np.fmax.accumulate(right, axis=1), np.fmin.accumulate(right, axis=1)  # x[:, w:w + j + 1]
+            peak[:, 0], floor[:, 0] = np.fmax(core_hi, lh[:, 0]), np.fmin(core_lo, ll[:, 0])
+            for j in range(1, n):
+                hi, lo = np.fmax(core_hi, rh[:, j - 1]), np.fmin(core_lo, rl[:, j - 1])
+                if j < n - 1:
+                    hi, lo = np.fmax(hi, lh[:, j]), np.fmin(lo, ll[:, j])
+                peak[:, j], floor[:, j] = hi, lo
+        for v, row in zip(levels, x):
+            v._hist = row[n:]
+            v._seen += n
+            v._queues_current = False
+        return peak, floor
+
     def __call__(self, log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n,) log-energy -> (peak (n,), floor (n,))."""
         e = np.asarray(log_energy, dtype=np.float64)
@@ -205,13 +236,13 @@ def voice_heard(peak: np.ndarray, floor: np.ndarray) -> np.ndarray:
 
 
 def silence_level(peak: np.ndarray, floor: np.ndarray, cfg: TimelineConfig) -> np.ndarray:
-    """(n,) loudest and quietest log-energy of each hop's window (:class:`VoiceLevel`) -> (n,)
+    """(n,) (or any shape) loudest and quietest log-energy of each hop's window (:class:`VoiceLevel`) -> (n,)
     the log-energy under which that hop is silence: the fixed level, or lower where the window
     held a voice (its loudest hop ``VOICE_OVER_FLOOR_DB`` over its quietest) that was quiet
     (see ``TimelineConfig.silence_below_voice_db``)."""
     fixed = cfg.silence_log_energy
     if cfg.silence_below_voice_db <= 0:
-        return np.full(len(peak), fixed)
+        return np.full(np.shape(peak), fixed)
     return np.where(voice_heard(peak, floor), np.minimum(peak - cfg.silence_below_voice_db / DB_PER_LOG, fixed), fixed)
 
 
@@ -303,6 +334,34 @@ class NoiseFilter:
             return labels
         self._pending += np.asarray(labels).tolist()
         return self._decide(False)
+
+    @staticmethod
+    def push_many(filters: list["NoiseFilter"], labels: np.ndarray) -> np.ndarray:
+        """Each of ``filters`` (the same settings, on, as many hops pending) pushed its row of
+        (S, n) ``labels`` -> (S, k) labels made final, the values and state each one's own
+        :meth:`push` gives: :meth:`_decide_loop`'s steps a hop at a time over every filter."""
+        f0, S = filters[0], len(filters)
+        cfg, ci = f0.cfg, f0.closed_index
+        pend = np.concatenate([np.array([f._pending for f in filters], dtype=np.int64).reshape(S, -1), labels], axis=1)
+        L = pend.shape[1]
+        k = max(0, L - cfg.filter_hops + 1)
+        cur = np.array([f._current for f in filters], dtype=np.int64)
+        out = np.empty((S, k), np.int64)
+        need, need_closed = max(cfg.filter_hops, 0), max(cfg.closed_filter_hops, 0)
+        for i in range(k):
+            head = pend[:, i]
+            # held[j]: the j hops from i all equal head; a need past the known hops is not met
+            # (the loop would count a shorter run).
+            held, run = [np.ones(S, bool)], np.ones(S, bool)
+            for j in range(1, max(need, need_closed) + 1):
+                run = run & (pend[:, i + j - 1] == head) if i + j - 1 < L else np.zeros(S, bool)
+                held.append(run)
+            met = np.where(head == ci, held[need_closed], held[need])
+            cur = np.where((head != cur) & met, head, cur)
+            out[:, i] = cur
+        for f, c, rest in zip(filters, cur.tolist(), pend[:, k:].tolist()):
+            f._current, f._pending = c, rest
+        return out
 
     def flush(self) -> np.ndarray:
         if not self.cfg.noise_filter:
