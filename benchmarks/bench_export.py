@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import soundfile as sf
-from machine import describe, lstm_flops_per_hop
+from machine import cache_bytecode, describe, lstm_flops_per_hop
 
 HERE = Path(__file__).resolve().parent
 
@@ -67,6 +67,7 @@ def main():
     model_args = ["--model", a.model] if a.model else []
     audio = speech(Path(a.real_dev), a.minutes, pauses=not a.no_pauses)
     seconds = len(audio) / 16000
+    bytecode = cache_bytecode()
     with tempfile.TemporaryDirectory() as tmp:
         wav = Path(tmp) / "speech.wav"
         sf.write(wav, audio, 16000, subtype="PCM_16")
@@ -76,7 +77,7 @@ def main():
         startup = min(child_cpu(base)[0] for _ in range(a.repeat))
         print(describe())
         print(f"audio: {seconds / 60:.1f} min of speech{' without its pauses' if a.no_pauses else ''}; process start-up (imports + model load): "
-              f"{startup:.2f} s CPU\n")
+              f"{startup:.2f} s CPU ({bytecode})\n")
         print("| format | CPU s (whole process) | x real time | CPU s without start-up | x real time |")
         print("|---|---|---|---|---|")
         for fmt in ("json", "frames"):

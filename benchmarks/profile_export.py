@@ -38,7 +38,9 @@ def main():
     import soundfile as sf
 
     from bench_export import speech
+    from machine import cache_bytecode
 
+    print(cache_bytecode())
     with tempfile.TemporaryDirectory() as tmp:
         wav = Path(tmp) / "speech.wav"
         sf.write(wav, speech(Path(a.real_dev), a.minutes), 16000, subtype="PCM_16")

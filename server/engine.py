@@ -78,23 +78,26 @@ def encode_round(entries: list[tuple[Any, list]]) -> list[tuple[int, list[str], 
     pairs, owner = [], []
     for i, (stream, blocks) in enumerate(entries):
         for b in blocks:
-            if len(b):
+            if len(b.viseme):
                 pairs.append((_encoder(stream), b))
                 owner.append(i)
     out: list = [EMPTY] * len(entries)
     if not pairs:
         return out
-    texts_of = viseme_texts_many(pairs)
-    parts: dict[int, list] = {}
-    for i, (enc, b), texts in zip(owner, pairs, texts_of):
-        parts.setdefault(i, []).append((enc, b, texts))
-    for i, got in parts.items():
-        texts: list[str] = []
-        names: list[str] = []
-        for enc, b, t in got:
-            texts += t
-            names += [enc.names[v] for v in np.asarray(b.viseme).tolist()]
-        out[i] = (int(got[0][1].start), texts, names, ws_text_frames(texts))
+    texts_of, names_of = viseme_texts_many(pairs, with_names=True)
+    # A stream's blocks are consecutive in pairs: most streams have one, taken as it is.
+    j, n = 0, len(pairs)
+    while j < n:
+        i, end = owner[j], j + 1
+        while end < n and owner[end] == i:
+            end += 1
+        if end == j + 1:
+            texts, names = texts_of[j], names_of[j]
+        else:
+            texts = [t for k in range(j, end) for t in texts_of[k]]
+            names = [m for k in range(j, end) for m in names_of[k]]
+        out[i] = (int(pairs[j][1].start), texts, names, ws_text_frames(texts))
+        j = end
     return out
 
 

@@ -10,7 +10,7 @@ import json
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Protocol
+from typing import Any, Iterable, Protocol, Sequence
 
 import numpy as np
 
@@ -358,8 +358,8 @@ class VisemeEncoder:
         intensity), in order."""
         return viseme_texts_many([(self, block)])[0]
 
-    def _format(self, block: Any, probs: list[str], intensity: list[str]) -> list[str]:
-        n = len(block.viseme)
+    def _format(self, block: Any, probs: list[str], intensity: list[str]) -> tuple[list[str], list[int]]:
+        """The block's event texts, and its mouths as indices into ``names``."""
         per = len(self.canonical_names)
         viseme = np.asarray(block.viseme).tolist()
         names = [self._names_json[v] for v in viseme]
@@ -368,9 +368,11 @@ class VisemeEncoder:
         else:
             canon = [self._canon_json[c] for c in np.asarray(block.probabilities).argmax(axis=1).tolist()]
         start, fps, template = int(block.start), self.fps, self._template
+        if len(viseme) == 1:   # most live pushes: one frame
+            return [template % (start, (start + 0.5) * 1000.0 / fps, names[0], *probs, intensity[0], canon[0])], viseme
         return [template % (start + i, (start + i + 0.5) * 1000.0 / fps, names[i],
                             *probs[i * per:(i + 1) * per], intensity[i], canon[i])
-                for i in range(n)]
+                for i in range(len(viseme))], viseme
 
     def events_of(self, start: int, names: list[str]) -> list[dict[str, Any]]:
         """Small event dicts for in-process subscribers (stages, the bus) beside the texts."""
@@ -379,14 +381,16 @@ class VisemeEncoder:
                 for i, v in enumerate(names)]
 
 
-def viseme_texts_many(pairs: list[tuple[VisemeEncoder, Any]]) -> list[list[str]]:
+def viseme_texts_many(pairs: list[tuple[VisemeEncoder, Any]], with_names: bool = False):
     """[(encoder, frame block)] -> each block's event texts (:meth:`VisemeEncoder.texts`): the
-    numbers of every block (a round's streams) are spelled in one pass."""
+    numbers of every block (a round's streams) are spelled in one pass. ``with_names``: also
+    each block's mouth names, as (texts of each, names of each)."""
     from live2d_sync.engine.formats.frames import _spelled
     sizes = [len(b.viseme) for _, b in pairs]
     full = [b for (_, b), n in zip(pairs, sizes) if n]
     if not full:
-        return [[] for _ in pairs]
+        empty = [[] for _ in pairs]
+        return (empty, [[] for _ in pairs]) if with_names else empty
     # round(float(v), 4) and round(float(v), 3), written as repr: what viseme_message's JSON
     # holds (a table lookup when every value is in [0, 1], else one by one).
     probs = _spelled(np.concatenate([b.probabilities for b in full]) if len(full) > 1 else full[0].probabilities,
@@ -394,21 +398,28 @@ def viseme_texts_many(pairs: list[tuple[VisemeEncoder, Any]]) -> list[list[str]]
     intensity = _spelled(np.concatenate([b.intensity for b in full]) if len(full) > 1 else full[0].intensity,
                          3, True, True)
     out: list[list[str]] = []
+    names_of: list[list[str]] = []
     a = 0
     for (enc, b), n in zip(pairs, sizes):
         if not n:
             out.append([])
+            names_of.append([])
             continue
         per = len(enc.canonical_names)
-        out.append(enc._format(b, probs[a * per:(a + n) * per], intensity[a:a + n]))
+        texts, viseme = enc._format(b, probs[a * per:(a + n) * per], intensity[a:a + n])
+        out.append(texts)
+        if with_names:
+            names_of.append([enc.names[v] for v in viseme])
         a += n
-    return out
+    return (out, names_of) if with_names else out
 
 
-def ws_text_frames(texts: Iterable[str]) -> bytes:
+def ws_text_frames(texts: Sequence[str]) -> bytes:
     """Texts as consecutive unmasked, uncompressed websocket text frames (RFC 6455 5.2), the
     bytes a server writes for each: a server's frames are the same for every recipient, so one
     event is framed once and written to the publisher and every watcher as it is."""
+    if len(texts) == 1 and (n := len(data := texts[0].encode("utf-8"))) < 65536:   # most live pushes
+        return (bytes((0x81, n)) if n < 126 else bytes((0x81, 126, n >> 8, n & 0xFF))) + data
     out = []
     for text in texts:
         data = text.encode("utf-8")

@@ -121,13 +121,14 @@ def test_batched_streams_equal_their_own_pushes(speech_16k):
         assert [f.to_dict() for f in got[i]] == [f.to_dict() for f in solo[i]]
 
 
-@pytest.mark.parametrize("refresh_hops", [None, 250])
-def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16k, monkeypatch, refresh_hops):
+@pytest.mark.parametrize("refresh_hops,fps", [(None, 24), (250, 24), (None, 12), (None, 30)])
+def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16k, monkeypatch, refresh_hops, fps):
     """A server round of a dozen streams (their voice levels read, and their mouths decided and
     filtered, together as arrays) gives
     every stream exactly the blocks its own pushes give, through pauses, from the first hop,
     and when a stream leaves the batch for a push of another size and comes back; with the
-    state refreshed every 2.5 s too (``refresh_hops``), so refreshes fall inside rounds."""
+    state refreshed every 2.5 s too (``refresh_hops``), so refreshes fall inside rounds; at
+    12 and 24 fps (frames read straight from the new hops) and 30 (with the hold pass)."""
     from live2d_sync.engine import lipsync
     from live2d_sync.engine.lipsync import push_many_blocks
     if refresh_hops:
@@ -145,13 +146,13 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
         if rng.random() < 0.2:
             sizes[int(rng.integers(len(offsets)))] = int(rng.choice([160, 960, 1000]))
         plan.append(sizes)
-    many = [LipSync() for _ in offsets]
-    solo = [LipSync() for _ in offsets]
+    many = [LipSync(fps=fps) for _ in offsets]
+    solo = [LipSync(fps=fps) for _ in offsets]
     pos = list(offsets)
     calls, finished = [], []
     real, real_finish = lipsync._read_level_many, lipsync._finish_many
     monkeypatch.setattr(lipsync, "_read_level_many", lambda s, f: calls.append(len(s)) or real(s, f))
-    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: finished.append(len(s)) or real_finish(s, p))
+    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p, e=False: finished.append(len(s)) or real_finish(s, p, e))
     for sizes in plan:
         chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
         got = push_many_blocks(list(zip(many, chunks)))

@@ -282,20 +282,26 @@ def test_encoded_viseme_events_are_byte_for_byte_the_json_of_viseme_message(fps,
 
 def test_ws_text_frames_are_rfc6455_text_frames():
     from server.protocol import ws_text_frames
-    texts = ["a", "é" * 70, "x" * 70000]
-    data = ws_text_frames(texts)
-    got, i = [], 0
-    while i < len(data):
-        assert data[i] == 0x81  # FIN, text, no mask
-        n = data[i + 1]
-        i += 2
-        if n == 126:
-            n = int.from_bytes(data[i:i + 2], "big")
+
+    def parse(data):
+        got, i = [], 0
+        while i < len(data):
+            assert data[i] == 0x81  # FIN, text, no mask
+            n = data[i + 1]
             i += 2
-        elif n == 127:
-            n = int.from_bytes(data[i:i + 8], "big")
-            i += 8
-        got.append(data[i:i + n].decode("utf-8"))
-        i += n
-    assert got == texts
+            if n == 126:
+                n = int.from_bytes(data[i:i + 2], "big")
+                i += 2
+            elif n == 127:
+                n = int.from_bytes(data[i:i + 8], "big")
+                i += 8
+            got.append(data[i:i + n].decode("utf-8"))
+            i += n
+        return got
+
+    texts = ["a", "é" * 70, "x" * 70000]
+    assert parse(ws_text_frames(texts)) == texts
+    # One text (a live push's one frame) of each length class, at the classes' edges too.
+    for text in ["", "a", "x" * 125, "x" * 126, "é" * 70, "x" * 65535, "x" * 65536]:
+        assert parse(ws_text_frames([text])) == [text]
     assert ws_text_frames([]) == b""

@@ -47,9 +47,9 @@ WARMUP_HOPS = 100
 BATCH_HOPS = 30000
 # Pieces run side by side, up to this many at once, so a call's buffers stay small.
 BATCH_ROWS = 16
-# Steps per model call in the fast path: longer calls cost no less per step, and ONNX Runtime
-# keeps memory for the largest call it has seen (16 rows x 512 steps of outputs: a few MB).
-CALL_STEPS = 512
+# Steps per model call in the fast path: short enough that a call's gate buffers (16 rows x 64
+# steps x 640 gates per member) stay in cache, long enough that the per-call cost is small.
+CALL_STEPS = 64
 
 
 # Every voice is brought to the level the model trained at: the loudest hop of its last few
@@ -552,6 +552,41 @@ class LipSync:
             self._final_start += drop
         return block
 
+    def _emit_new(self, labels: np.ndarray, probs: np.ndarray, intensity: np.ndarray) -> FrameBlock:
+        """:meth:`_emit_frames` (live, no hold pass) right after ``labels``, ``probs`` and
+        ``intensity`` (k hops, already counted in ``_hops_final``) became final: when the frames
+        shown and the hops kept fall in the new hops, they are read from (views of) these
+        arrays instead of from their concatenation with the hops kept before."""
+        m = len(self._final_labels)
+        fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
+        k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
+        while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
+            k_end -= 1
+        while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
+            k_end += 1
+        start = self._final_start
+        first = int((k0 + 0.5) * 1000.0 / fps // hop_ms) - start     # the first frame's hop
+        drop = max(0, min(int((k_end + 0.5) * 1000.0 / fps // hop_ms), hops_final) - start)
+        if k_end <= k0 or first < m or drop < m or k_end - k0 > _QUEUE_HOPS:
+            self._final_labels = np.concatenate([self._final_labels, labels])
+            self._final_probs = np.concatenate([self._final_probs, probs])
+            self._final_intensity = np.concatenate([self._final_intensity, intensity])
+            return self._emit_frames(None)
+        last = hops_final - 1 - start - m
+        if k_end == k0 + 1:       # one frame (most live pushes): its hop is the first's
+            r = min(first - m, last)
+            rel = slice(r, r + 1)
+        else:
+            rel = np.array([min(int((k + 0.5) * 1000.0 / fps // hop_ms) - start - m, last) for k in range(k0, k_end)],
+                           dtype=np.int64)
+        block = FrameBlock(k0, labels[rel], probs[rel], intensity[rel])
+        self._frames_out = k_end
+        self._final_labels = labels[drop - m:]
+        self._final_probs = probs[drop - m:]
+        self._final_intensity = intensity[drop - m:]
+        self._final_start = start + drop
+        return block
+
     # --- public ------------------------------------------------------------------------------
 
     def windows_for(self, samples: np.ndarray) -> np.ndarray:
@@ -879,21 +914,30 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
     done = set()
     for idx in groups.values():
         if len(idx) >= _MANY_STREAMS:
-            _finish_many([items[k][0] for k in idx], [items[k][2] for k in idx])
+            group = [items[k][0] for k in idx]
+            emit = all(ls._hold.hold <= 1 for ls in group)
+            blocks = _finish_many(group, [items[k][2] for k in idx], emit)
+            if emit:
+                for k, b in zip(idx, blocks):
+                    out[k] = b
             done.update(idx)
     for k, (ls, f, p) in enumerate(items):
-        out[k] = ls._emit_frames(None) if k in done else ls.frames_from(f, p)
+        if out[k] is None:
+            out[k] = ls._emit_frames(None) if k in done else ls.frames_from(f, p)
     return out
 
 
-def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
+def _finish_many(streams: list["LipSync"], probs: list[np.ndarray], emit: bool = False) -> list[FrameBlock]:
     """:meth:`LipSync._model_step` then :meth:`LipSync._finalize_hops` (not final) of streams
     that share their settings, each with n new model outputs, n hops to decide and L0 hops
     waiting in the noise filter, on (streams, hops) arrays. The same operations as one stream's
     calls on each row: matmul over a stack runs the product slice by slice (bit-equal to one
     stream's), argmax, :meth:`NoiseFilter.push_many`, and the peak's decay with np.where for
-    the conditionals before :func:`_mouth_opening`."""
+    the conditionals before :func:`_mouth_opening`. With ``emit`` (streams with no hold pass)
+    it also returns each stream's :meth:`LipSync._emit_frames`, read from the new hops'
+    arrays (:meth:`LipSync._emit_new`)."""
     ls0, n = streams[0], len(probs[0])
+    blocks: list[FrameBlock] = []
     # _model_step (every stream past its first d steps: no output is skipped).
     levels, silent = [], []
     for ls in streams:
@@ -920,7 +964,7 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
         for s, ls in enumerate(streams):
             ls._hop_probs = [probs_all[s]]
             ls._hop_level = rows[s]
-        return
+        return [ls._emit_frames(None) for ls in streams] if emit else blocks
     # _intensity_few over every stream: the peak's decay a hop at a time, then the opening.
     lv = np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2)
     db, floor = lv[:, :, 0] * DB_PER_LOG, lv[:, :, 1] * DB_PER_LOG
@@ -932,14 +976,19 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
         peak = np.where(q > db[:, i], q, db[:, i])
         peaks[:, i] = peak
     opening = _mouth_opening(db, peaks, floor)
+    new_probs = probs_all[:, :k]
     for s, (ls, pk) in enumerate(zip(streams, peak.tolist())):
         ls._peak_db = pk
         ls._hop_probs = [probs_all[s, k:]]
         ls._hop_level = rows[s][k:]
-        ls._final_labels = np.concatenate([ls._final_labels, decided[s]])
-        ls._final_probs = np.concatenate([ls._final_probs, probs_all[s, :k]])
-        ls._final_intensity = np.concatenate([ls._final_intensity, opening[s]])
         ls._hops_final += k
+        if emit:
+            blocks.append(ls._emit_new(decided[s], new_probs[s], opening[s]))
+        else:
+            ls._final_labels = np.concatenate([ls._final_labels, decided[s]])
+            ls._final_probs = np.concatenate([ls._final_probs, new_probs[s]])
+            ls._final_intensity = np.concatenate([ls._final_intensity, opening[s]])
+    return blocks
 
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
