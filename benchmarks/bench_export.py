@@ -6,9 +6,16 @@ the audio's length, for each format; then a per-stage split measured in-process.
 
     python benchmarks/bench_export.py [--minutes 10] [--real-dev ../shared/data/real_dev] [--model M.onnx]
     python benchmarks/bench_export.py --no-pauses     # the same speech with its pauses taken out
+    python benchmarks/bench_export.py --against OTHER_CHECKOUT [--pairs 10]   # two checkouts, taking turns
 
 ``--no-pauses`` drops every 10 ms window quieter than 35 dB under the clip's loudest, so the
 file is one long run of speech with no pause where the engine could reset the LSTM.
+
+``--against`` runs this checkout's export and another's (``git worktree add /tmp/old <rev>``)
+as whole processes, one after the other, the order swapped every pair, on the speech with and
+without its pauses: on a shared machine the same command reads tens of percent apart from one
+minute to the next, so two checkouts are compared pair by pair (the median of the pairs'
+ratios), not by two separate runs of this script.
 """
 import argparse
 import os
@@ -54,6 +61,39 @@ def child_cpu(cmd) -> tuple[float, float]:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), time.time() - t
 
 
+def compare(a, other: Path, model_args: list[str]) -> None:
+    """--against: this checkout and ``other`` exporting the same files alternately."""
+    import compileall
+    import statistics
+    this = HERE.parent
+    for root in (other / "live2d_sync", other / "server"):
+        compileall.compile_dir(str(root), quiet=1)
+    print(describe())
+    print(f"this checkout: {this}; other: {other}; {a.pairs} pairs, whole process CPU s, json\n")
+    print("| speech | this checkout: median CPU s (x real time) | other | this / other, median of pairs |")
+    print("|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for pauses in (True, False):
+            audio = speech(Path(a.real_dev), a.minutes, pauses=pauses)
+            seconds = len(audio) / 16000
+            wav = Path(tmp) / "speech.wav"
+            sf.write(wav, audio, 16000, subtype="PCM_16")
+            cpu: dict[Path, list[float]] = {this: [], other: []}
+            for k in range(a.pairs):
+                for root in (this, other) if k % 2 == 0 else (other, this):
+                    env = dict(os.environ, PYTHONPATH=str(root))
+                    cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(Path(tmp) / "o.json"),
+                           "--format", "json", "-q", *model_args]
+                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    subprocess.run(cmd, check=True, capture_output=True, env=env)
+                    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    cpu[root].append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+            mt, mo = statistics.median(cpu[this]), statistics.median(cpu[other])
+            ratio = statistics.median(t / o for t, o in zip(cpu[this], cpu[other]))
+            print(f"| {'with its pauses' if pauses else 'without pauses'} | {mt:.3f} ({seconds / mt:.0f}x) | "
+                  f"{mo:.3f} ({seconds / mo:.0f}x) | {ratio:.3f} |")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=10)
@@ -63,8 +103,13 @@ def main():
     ap.add_argument("--no-pauses", action="store_true", help="take the speech's pauses out (see above)")
     ap.add_argument("--memory-minutes", type=float, nargs="*", default=[10, 60],
                     help="also report the export process's peak memory for files this long")
+    ap.add_argument("--against", metavar="CHECKOUT", help="compare with another checkout's export (see above)")
+    ap.add_argument("--pairs", type=int, default=10, help="with --against: runs of each")
     a = ap.parse_args()
     model_args = ["--model", a.model] if a.model else []
+    if a.against:
+        cache_bytecode()
+        return compare(a, Path(a.against).resolve(), model_args)
     audio = speech(Path(a.real_dev), a.minutes, pauses=not a.no_pauses)
     seconds = len(audio) / 16000
     bytecode = cache_bytecode()

@@ -47,9 +47,9 @@ WARMUP_HOPS = 100
 BATCH_HOPS = 30000
 # Pieces run side by side, up to this many at once, so a call's buffers stay small.
 BATCH_ROWS = 16
-# Steps per model call in the fast path: short enough that a call's gate buffers (16 rows x 64
-# steps x 640 gates per member) stay in cache, long enough that the per-call cost is small.
-CALL_STEPS = 64
+# Steps per model call in the fast path: longer calls cost no less per step, and ONNX Runtime
+# keeps memory for the largest call it has seen (16 rows x 512 steps of outputs: a few MB).
+CALL_STEPS = 512
 
 
 # Every voice is brought to the level the model trained at: the loudest hop of its last few
