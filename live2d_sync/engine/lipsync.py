@@ -512,21 +512,23 @@ class LipSync:
             return (k + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
         return (np.asarray(k) + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
 
+    def _first_unfinal_frame(self) -> int:
+        """The first output frame (not before the next to emit) whose hop is not final yet: a
+        closed-form guess, then the same floor arithmetic as _hop_of decides the edge exactly."""
+        fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
+        k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
+        while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
+            k_end -= 1
+        while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
+            k_end += 1
+        return k_end
+
     def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
         """Output frames whose hop is final (at the end: every remaining frame up to the total)."""
         # _hop_of's int form written out (the same float64 arithmetic): a live push calls it a
         # few times per stream.
         fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
-        if n_frames_total is None:
-            # The first frame whose hop is not final yet: a closed-form guess, then the same
-            # floor arithmetic as _hop_of decides the edge exactly.
-            k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
-            while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
-                k_end -= 1
-            while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
-                k_end += 1
-        else:
-            k_end = max(k0, n_frames_total)
+        k_end = self._first_unfinal_frame() if n_frames_total is None else max(k0, n_frames_total)
         if k_end <= k0:
             return FrameBlock.empty(k0)
         # At the very end resampling can leave a frame centre just past the last hop.
@@ -559,11 +561,7 @@ class LipSync:
         arrays instead of from their concatenation with the hops kept before."""
         m = len(self._final_labels)
         fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
-        k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
-        while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
-            k_end -= 1
-        while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
-            k_end += 1
+        k_end = self._first_unfinal_frame()
         start = self._final_start
         first = int((k0 + 0.5) * 1000.0 / fps // hop_ms) - start     # the first frame's hop
         drop = max(0, min(int((k_end + 0.5) * 1000.0 / fps // hop_ms), hops_final) - start)
