@@ -2,6 +2,7 @@
 ``push_many_blocks`` (and of the server's ``encode_round`` of its frames) with N live streams, each fed real speech in chunks of ``--chunk-ms``.
 
     python benchmarks/bench_rounds.py [--n 40] [--chunk-ms 40] [--seconds 20] [--profile]
+    python benchmarks/bench_rounds.py --n 20 --paced [--spin]   # rounds as the server paces them
 
 Each stream starts at its own offset into the speech (as independent streamers would), and
 every round pushes one chunk to each stream, as ``live2d-sync serve`` does under load. The ONNX
@@ -36,6 +37,8 @@ def main():
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--paced", action="store_true",
                     help="start a round every --chunk-ms and sleep between, as the server does, instead of back to back")
+    ap.add_argument("--spin", action="store_true",
+                    help="with --paced: wait for each round by spinning, never leaving the CPU, instead of sleeping")
     a = ap.parse_args()
     from live2d_sync.engine import lipsync
     from live2d_sync.engine.lipsync import LipSync, push_many_blocks
@@ -54,7 +57,11 @@ def main():
         start = time.perf_counter()
         for r in range(n_rounds):
             if a.paced and (wait := start + r * a.chunk_ms / 1000 - time.perf_counter()) > 0:
-                time.sleep(wait)
+                if a.spin:
+                    while time.perf_counter() < start + r * a.chunk_ms / 1000:
+                        pass
+                else:
+                    time.sleep(wait)
             work = [(s, audio[o + r * chunk:o + (r + 1) * chunk]) for s, o in zip(streams, offsets)]
             t = time.thread_time()
             blocks = push_many_blocks(work)
@@ -88,7 +95,7 @@ def main():
 
     model.run = timed_run
     print(describe())
-    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {n_rounds} rounds{' paced in real time' if a.paced else ''}, load {os.getloadavg()[0]:.2f}\n")
+    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {n_rounds} rounds{(' paced in real time' + (', spinning between' if a.spin else '')) if a.paced else ''}, load {os.getloadavg()[0]:.2f}\n")
     print("| repeat | push_many_blocks µs per stream-push (p50 round) | mean | of which model |"
           " encode_round µs per stream-push | ms CPU per stream-second (both) |")
     print("|---|---|---|---|---|---|")
