@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -218,6 +219,11 @@ class LipSync:
         self._rest = RestOnSilence(timeline)
         self._filter = NoiseFilter(timeline, self._closed_index)
         self._hold = MinimumHold(timeline, fps)
+        # What a round's array stages group streams by: their settings, one shared tuple for
+        # equal settings (so a stage compares one id); None where a subclass changes a step
+        # those stages stand in for, so it always takes its own calls.
+        key = (id(self.model), id(info.features), id(timeline), fps, mouth_set, self._closed_gain)
+        self._round_key = _ROUND_KEYS.setdefault(key, key) if _batches_as_arrays(type(self)) else None
         self.reset()
 
     @property
@@ -733,6 +739,15 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
 # _read_levels, _pieces_many, _frames_from_many) when at least this many share it; fewer take
 # the per-stream way, which gathers no arrays (docs/experiments.md, a round's streams as arrays).
 _MANY_STREAMS = 8
+# LipSync's steps that the array stages do for many streams at once.
+_BATCHED_STEPS = ("windows_for", "_read_level", "_pieces", "_cuts", "_model_step", "_finalize_hops")
+_ROUND_KEYS: dict[tuple, tuple] = {}
+
+
+@lru_cache(maxsize=None)
+def _batches_as_arrays(cls: type) -> bool:
+    """Whether a LipSync class keeps every step the array stages stand in for."""
+    return all(getattr(cls, name) is getattr(LipSync, name) for name in _BATCHED_STEPS)
 
 
 def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -770,8 +785,8 @@ def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarra
     groups: dict[tuple, list[int]] = {}
     for i, (ls, x) in enumerate(streams):
         fs = ls._features
-        if (type(x) is np.ndarray and x.dtype == np.float32 and x.ndim == 1 and len(x) and ls._same_rate
-                and not ls._finished and not fs.finished and type(ls).windows_for is LipSync.windows_for):
+        if (ls._round_key is not None and type(x) is np.ndarray and x.dtype == np.float32 and x.ndim == 1
+                and len(x) and ls._same_rate and not ls._finished and not fs.finished):
             # Settings by identity: hashing a frozen dataclass per stream costs more than the
             # grouping saves, and a server's streams share their model's settings object.
             groups.setdefault((len(x), len(fs._buf), id(fs.cfg)), []).append(i)
@@ -799,7 +814,7 @@ def _pieces_many(streams: list["LipSync"], reads: list) -> list[list[tuple[np.nd
     out: list = [None] * len(streams)
     groups: dict[tuple, list[int]] = {}
     for i, (ls, r) in enumerate(zip(streams, reads)):
-        if r is not None and type(ls)._pieces is LipSync._pieces and type(ls)._cuts is LipSync._cuts:
+        if r is not None and ls._round_key is not None:
             groups.setdefault((len(r[0]), ls._reset_hops), []).append(i)
     for (n, reset), idx in groups.items():
         if len(idx) < _MANY_STREAMS:
@@ -831,8 +846,8 @@ def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tupl
     out: list = [None] * len(streams)
     groups: dict[tuple, list[int]] = {}
     for i, (ls, f) in enumerate(zip(streams, feats)):
-        if 0 < len(f) <= _QUEUE_HOPS and type(ls)._read_level is LipSync._read_level:
-            groups.setdefault((len(f), id(ls.timeline), id(ls.features_cfg), ls._voice.window_hops), []).append(i)
+        if 0 < len(f) <= _QUEUE_HOPS and ls._round_key is not None:
+            groups.setdefault((len(f), id(ls._round_key)), []).append(i)
     for idx in groups.values():
         if len(idx) >= _MANY_STREAMS:
             for i, r in zip(idx, _read_level_many([streams[i] for i in idx], [feats[i] for i in idx])):
@@ -903,11 +918,10 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
     groups: dict[tuple, list[int]] = {}
     for k, (ls, f, p) in enumerate(items):
         n = len(p)
-        if (0 < n and n + len(ls._filter._pending) <= _QUEUE_HOPS and n == len(f) and ls._steps >= ls.model.info.delay_hops
-                and ls._peak_db is not None and ls.timeline.noise_filter and len(ls._hop_probs) == 1
-                and type(ls)._model_step is LipSync._model_step and type(ls)._finalize_hops is LipSync._finalize_hops):
-            key = (n, len(ls._filter._pending), len(ls._hop_probs[0]), ls.model.info.delay_hops, ls.mouth_set,
-                   ls._closed_gain, ls._closed_index, id(ls.timeline), ls.features_cfg.hop_ms)
+        if (ls._round_key is not None and 0 < n and n + len(ls._filter._pending) <= _QUEUE_HOPS and n == len(f)
+                and ls._peak_db is not None and len(ls._hop_probs) == 1 and ls.timeline.noise_filter
+                and ls._steps >= ls.model.info.delay_hops):
+            key = (n, len(ls._filter._pending), len(ls._hop_probs[0]), id(ls._round_key))
             groups.setdefault(key, []).append(k)
     done = set()
     for idx in groups.values():
