@@ -1,6 +1,6 @@
 """Two checkouts' engine rounds, interleaved in one process: which is cheaper, and by how much.
 
-    python benchmarks/ab_rounds.py OLD_CHECKOUT [NEW_CHECKOUT] [--n 40] [--rounds 1500] [--chunk-ms 40]
+    python benchmarks/ab_rounds.py OLD_CHECKOUT [NEW_CHECKOUT] [--n 40] [--rounds 1500] [--chunk-ms 40] [--paced]
 
 (NEW_CHECKOUT defaults to this one; ``git worktree add /tmp/old <rev>`` makes an old one.)
 On a shared machine the CPU time of the same code moves by a factor of two between hours, and
@@ -10,7 +10,8 @@ the engine (``live2d_sync`` and the server's frame encoding, loaded under other 
 same N streams of real speech, and take turns round by round, the order swapped every round,
 so both see the machine in the same state. Prints each one's CPU µs per stream-push (the
 round's ``push_many_blocks``, and ``encode_round``) and their ratio. Pointing both at one
-checkout reads 1.000 within about 0.5 %.
+checkout reads 1.000 within about 0.5 %. ``--paced`` runs a pair of rounds every ``--chunk-ms``
+and sleeps between, so both meet the cold caches a server's rounds meet (bench_rounds --paced).
 """
 import argparse
 import importlib
@@ -57,6 +58,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=1500)
     ap.add_argument("--warmup", type=int, default=50, help="rounds run first and not counted")
     ap.add_argument("--chunk-ms", type=int, default=40)
+    ap.add_argument("--paced", action="store_true",
+                    help="a pair of rounds every --chunk-ms, sleeping between, as the server's rounds come")
     a = ap.parse_args()
     rate = 16000
     chunk = rate * a.chunk_ms // 1000
@@ -72,7 +75,10 @@ def main():
             sides[tag] = (push, encode, [LipSync(rate, model=model) for _ in range(a.n)])
         push_cpu = {t: np.zeros(total) for t in sides}
         enc_cpu = {t: np.zeros(total) for t in sides}
+        start = time.perf_counter()
         for r in range(total):
+            if a.paced and (wait := start + r * a.chunk_ms / 1000 - time.perf_counter()) > 0:
+                time.sleep(wait)
             for tag in ("a", "b") if r % 2 == 0 else ("b", "a"):
                 push, encode, streams = sides[tag]
                 work = [(s, audio[o + r * chunk:o + (r + 1) * chunk]) for s, o in zip(streams, offsets)]
@@ -82,7 +88,8 @@ def main():
                 encode([(s, [b]) for s, b in zip(streams, blocks)])
                 push_cpu[tag][r], enc_cpu[tag][r] = t1 - t, time.thread_time() - t1
     print(describe())
-    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {a.rounds} rounds each after {a.warmup}, taking turns\n")
+    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {a.rounds} rounds each after {a.warmup}, taking turns"
+          f"{', a pair every ' + str(a.chunk_ms) + ' ms' if a.paced else ''}\n")
     print("| checkout | push_many_blocks µs per stream-push | encode_round µs | both |")
     print("|---|---|---|---|")
     both = {}
