@@ -311,6 +311,15 @@ class ProcessBackend:
             holder.streams.add(sid)
         return RemoteStream(sid, sample_rate, lookahead, k, holder.generation)
 
+    def forget(self, drops) -> None:
+        """Stop counting these streams as held (their drop reaches the child with the next
+        round), so a new stream placed before that round does not count them."""
+        with self._lock:
+            for s in drops:
+                child = self._children[s.child]
+                if s.generation == child.generation:
+                    child.streams.discard(s.id)
+
     def _place(self) -> int:
         held = [len(c.streams) for c in self._children]
         return next((k for k, n in enumerate(held) if n < self.fill_streams),
@@ -496,6 +505,8 @@ class EngineWorker:
         if not job.closed:
             job.closed = True
             self._drops.append(job.stream)
+            if self._wake is not None:
+                self._wake.set()       # free its state now, not at the next stream's audio
         job.pending.clear()
         job.pending_samples = 0
         self._jobs.discard(job)
@@ -503,6 +514,9 @@ class EngineWorker:
 
     # --- rounds ---------------------------------------------------------------------------------
     def _thread_round(self, calls, work, drops):
+        forget = getattr(self.backend, "forget", None)
+        if forget is not None and drops:
+            forget(drops)              # before placing this round's new streams
         call_results = []
         for args, _ in calls:
             try:

@@ -601,6 +601,19 @@ def test_engine_processes_share_the_streams_and_each_gets_the_export_frames(fill
         assert json.loads(http(s, "/v1/stats")[2])["engine"]["processes"] == 2
 
 
+def test_the_start_up_probes_are_let_go_before_any_stream_arrives():
+    """The streams that load the model in each engine process at start-up are dropped at once,
+    not with the first stream's audio, so they never count toward a process's share."""
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=3)) as s:
+        held = None
+        for _ in range(100):
+            held = s.call(lambda srv: [len(c.streams) for c in srv.worker.backend._children])
+            if held == [0, 0]:
+                break
+            time.sleep(0.02)
+        assert held == [0, 0]
+
+
 def test_a_dead_engine_process_loses_only_its_own_streams():
     """An engine process killed mid-stream fails the streams it held, with an error naming
     what happened; the other process's streams go on to the export's frames, and a new stream
