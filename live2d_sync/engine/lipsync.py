@@ -223,7 +223,7 @@ class LipSync:
         # equal settings (so a stage compares one id); None where a subclass changes a step
         # those stages stand in for, so it always takes its own calls.
         key = (id(self.model), id(info.features), id(timeline), fps, mouth_set, self._closed_gain)
-        self._round_key = _ROUND_KEYS.setdefault(key, key) if _batches_as_arrays(type(self)) else None
+        self._round_key = _intern_round_key(key) if _batches_as_arrays(type(self)) else None
         self.reset()
 
     @property
@@ -742,6 +742,15 @@ _MANY_STREAMS = 8
 # LipSync's steps that the array stages do for many streams at once.
 _BATCHED_STEPS = ("windows_for", "_read_level", "_pieces", "_cuts", "_model_step", "_finalize_hops")
 _ROUND_KEYS: dict[tuple, tuple] = {}
+# Emptied past this many (settings objects made per stream would otherwise add a key each);
+# streams made before and after a clearing only stop sharing rounds' arrays.
+_MAX_ROUND_KEYS = 4096
+
+
+def _intern_round_key(key: tuple) -> tuple:
+    if len(_ROUND_KEYS) >= _MAX_ROUND_KEYS:
+        _ROUND_KEYS.clear()
+    return _ROUND_KEYS.setdefault(key, key)
 
 
 @lru_cache(maxsize=None)
