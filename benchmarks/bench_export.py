@@ -53,21 +53,25 @@ def speech(real_dev: Path, minutes: float, pauses: bool = True) -> np.ndarray:
     return np.tile(one, reps)[: int(minutes * 60 * 16000)]
 
 
-def child_cpu(cmd) -> tuple[float, float]:
+def child_cpu(cmd, env=None) -> tuple[float, float]:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.time()
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), time.time() - t
 
 
+def export_cmd(wav: Path, out: Path, fmt: str, model_args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q",
+            *model_args]
+
+
 def compare(a, other: Path, model_args: list[str]) -> None:
     """--against: this checkout and ``other`` exporting the same files alternately."""
-    import compileall
     import statistics
     this = HERE.parent
-    for root in (other / "live2d_sync", other / "server"):
-        compileall.compile_dir(str(root), quiet=1)
+    for root in (this, other):
+        cache_bytecode(root)
     print(describe())
     print(f"this checkout: {this}; other: {other}; {a.pairs} pairs, whole process CPU s, json\n")
     print("| speech | this checkout: median CPU s (x real time) | other | this / other, median of pairs |")
@@ -81,13 +85,8 @@ def compare(a, other: Path, model_args: list[str]) -> None:
             cpu: dict[Path, list[float]] = {this: [], other: []}
             for k in range(a.pairs):
                 for root in (this, other) if k % 2 == 0 else (other, this):
-                    env = dict(os.environ, PYTHONPATH=str(root))
-                    cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(Path(tmp) / "o.json"),
-                           "--format", "json", "-q", *model_args]
-                    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    subprocess.run(cmd, check=True, capture_output=True, env=env)
-                    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-                    cpu[root].append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+                    cmd = export_cmd(wav, Path(tmp) / "o.json", "json", model_args)
+                    cpu[root].append(child_cpu(cmd, dict(os.environ, PYTHONPATH=str(root)))[0])
             mt, mo = statistics.median(cpu[this]), statistics.median(cpu[other])
             ratio = statistics.median(t / o for t, o in zip(cpu[this], cpu[other]))
             print(f"| {'with its pauses' if pauses else 'without pauses'} | {mt:.3f} ({seconds / mt:.0f}x) | "
@@ -108,7 +107,6 @@ def main():
     a = ap.parse_args()
     model_args = ["--model", a.model] if a.model else []
     if a.against:
-        cache_bytecode()
         return compare(a, Path(a.against).resolve(), model_args)
     audio = speech(Path(a.real_dev), a.minutes, pauses=not a.no_pauses)
     seconds = len(audio) / 16000
@@ -127,8 +125,7 @@ def main():
         print("|---|---|---|---|---|")
         for fmt in ("json", "frames"):
             out = Path(tmp) / f"out.{fmt}"
-            cmd = [sys.executable, "-m", "live2d_sync.cli", "export", str(wav), "-o", str(out), "--format", fmt, "-q",
-                   *model_args]
+            cmd = export_cmd(wav, out, fmt, model_args)
             cpu = min(child_cpu(cmd)[0] for _ in range(a.repeat))
             print(f"| {fmt} | {cpu:.2f} | {seconds / cpu:.0f} | {cpu - startup:.2f} | {seconds / (cpu - startup):.0f} |")
 

@@ -44,17 +44,21 @@ def describe() -> str:
             f"{matmul_gflops():.0f} GFLOP per CPU second")
 
 
-def cache_bytecode() -> str:
-    """Write the project's bytecode (as a user's first run or a non-editable install does), so a
-    timed start-up does not include compiling its source; returns a note for the report.
+def cache_bytecode(checkout=None) -> str:
+    """Write the bytecode of a checkout's packages (default: the ones imported here), as a
+    user's first run or a non-editable install does, so a timed start-up does not include
+    compiling their source; returns a note for the report.
 
     With PYTHONDONTWRITEBYTECODE set, as on this workplace's machines, Python would otherwise
-    compile the project's modules at every start (about 40 ms of CPU; docs/performance.md).
+    compile the project's modules at every start (40-60 ms of CPU; docs/performance.md).
     """
     import compileall
     import importlib.util
-    roots = [importlib.util.find_spec(p).submodule_search_locations[0] for p in ("live2d_sync", "server")]
+    from pathlib import Path
+    packages = ("live2d_sync", "server")
+    roots = ([Path(checkout) / p for p in packages] if checkout is not None else
+             [importlib.util.find_spec(p).submodule_search_locations[0] for p in packages])
     for root in roots:
-        compileall.compile_dir(root, quiet=1)
+        compileall.compile_dir(str(root), quiet=1)
     set_ = "PYTHONDONTWRITEBYTECODE is set here; " if os.environ.get("PYTHONDONTWRITEBYTECODE") else ""
     return f"{set_}the project's bytecode is cached, as after any first run"

@@ -74,30 +74,22 @@ def encode_blocks(stream, blocks) -> tuple[int, list[str], list[str], bytes]:
 
 def encode_round(entries: list[tuple[Any, list]]) -> list[tuple[int, list[str], list[str], bytes]]:
     """:func:`encode_blocks` for every stream of a round, spelling all their numbers at once."""
-    from .protocol import viseme_texts_many, ws_text_frames
+    from live2d_sync.engine.lipsync import FrameBlock
+
+    from .protocol import viseme_events_many, ws_text_frames
     pairs, owner = [], []
     for i, (stream, blocks) in enumerate(entries):
-        for b in blocks:
-            if len(b.viseme):
-                pairs.append((_encoder(stream), b))
-                owner.append(i)
+        # A push and a flush in one round: one block of consecutive frames.
+        b = blocks[0] if len(blocks) == 1 else FrameBlock.concat(blocks)
+        if len(b.viseme):
+            pairs.append((_encoder(stream), b))
+            owner.append(i)
     out: list = [EMPTY] * len(entries)
     if not pairs:
         return out
-    texts_of, names_of = viseme_texts_many(pairs, with_names=True)
-    # A stream's blocks are consecutive in pairs: most streams have one, taken as it is.
-    j, n = 0, len(pairs)
-    while j < n:
-        i, end = owner[j], j + 1
-        while end < n and owner[end] == i:
-            end += 1
-        if end == j + 1:
-            texts, names = texts_of[j], names_of[j]
-        else:
-            texts = [t for k in range(j, end) for t in texts_of[k]]
-            names = [m for k in range(j, end) for m in names_of[k]]
-        out[i] = (int(pairs[j][1].start), texts, names, ws_text_frames(texts))
-        j = end
+    texts_of, names_of = viseme_events_many(pairs)
+    for i, (_, b), texts, names in zip(owner, pairs, texts_of, names_of):
+        out[i] = (int(b.start), texts, names, ws_text_frames(texts))
     return out
 
 
@@ -164,6 +156,9 @@ class ThreadBackend:
     def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
                    child: int | None = None):
         return new_stream(sample_rate, fps, mouth_set, model)
+
+    def forget(self, drops) -> None:
+        """Nothing to count: this backend places no streams."""
 
     def round(self, work, drops) -> list:
         return run_round(work, self._batched)
@@ -312,8 +307,8 @@ class ProcessBackend:
         return RemoteStream(sid, sample_rate, lookahead, k, holder.generation)
 
     def forget(self, drops) -> None:
-        """Stop counting these streams as held (their drop reaches the child with the next
-        round), so a new stream placed before that round does not count them."""
+        """Stop counting these streams as held, before the round that places this round's new
+        streams (the drops themselves reach the children with that round)."""
         with self._lock:
             for s in drops:
                 child = self._children[s.child]
@@ -340,10 +335,8 @@ class ProcessBackend:
                 part = parts.setdefault(s.child, ([], [], []))
                 part[0].append(i)
                 part[1].append((s.id, x, f))
-            for s in drops:
-                child = self._children[s.child]
-                if s.generation == child.generation:
-                    child.streams.discard(s.id)
+            for s in drops:      # no longer counted: the worker called forget first
+                if s.generation == self._children[s.child].generation:
                     parts.setdefault(s.child, ([], [], []))[2].append(s.id)
             sent = []
             for k, (idx, items, dropped) in parts.items():
@@ -514,9 +507,8 @@ class EngineWorker:
 
     # --- rounds ---------------------------------------------------------------------------------
     def _thread_round(self, calls, work, drops):
-        forget = getattr(self.backend, "forget", None)
-        if forget is not None and drops:
-            forget(drops)              # before placing this round's new streams
+        if drops:
+            self.backend.forget(drops)     # before placing this round's new streams
         call_results = []
         for args, _ in calls:
             try:

@@ -368,7 +368,7 @@ class VisemeEncoder:
         else:
             canon = [self._canon_json[c] for c in np.asarray(block.probabilities).argmax(axis=1).tolist()]
         start, fps, template = int(block.start), self.fps, self._template
-        if len(viseme) == 1:   # most live pushes: one frame
+        if len(viseme) == 1:   # most live pushes: one frame, no slices of the spelled numbers
             return [template % (start, (start + 0.5) * 1000.0 / fps, names[0], *probs, intensity[0], canon[0])], viseme
         return [template % (start + i, (start + i + 0.5) * 1000.0 / fps, names[i],
                             *probs[i * per:(i + 1) * per], intensity[i], canon[i])
@@ -381,56 +381,57 @@ class VisemeEncoder:
                 for i, v in enumerate(names)]
 
 
-def viseme_texts_many(pairs: list[tuple[VisemeEncoder, Any]], with_names: bool = False):
+def viseme_texts_many(pairs: list[tuple[VisemeEncoder, Any]]) -> list[list[str]]:
     """[(encoder, frame block)] -> each block's event texts (:meth:`VisemeEncoder.texts`): the
-    numbers of every block (a round's streams) are spelled in one pass. ``with_names``: also
-    each block's mouth names, as (texts of each, names of each)."""
+    numbers of every block (a round's streams) are spelled in one pass."""
+    return viseme_events_many(pairs)[0]
+
+
+def viseme_events_many(pairs: list[tuple[VisemeEncoder, Any]]) -> tuple[list[list[str]], list[list[str]]]:
+    """:func:`viseme_texts_many`, and each block's mouth names beside its texts."""
     from live2d_sync.engine.formats.frames import _spelled
     sizes = [len(b.viseme) for _, b in pairs]
     full = [b for (_, b), n in zip(pairs, sizes) if n]
+    texts_of: list[list[str]] = [[] for _ in pairs]
+    names_of: list[list[str]] = [[] for _ in pairs]
     if not full:
-        empty = [[] for _ in pairs]
-        return (empty, [[] for _ in pairs]) if with_names else empty
+        return texts_of, names_of
     # round(float(v), 4) and round(float(v), 3), written as repr: what viseme_message's JSON
     # holds (a table lookup when every value is in [0, 1], else one by one).
     probs = _spelled(np.concatenate([b.probabilities for b in full]) if len(full) > 1 else full[0].probabilities,
                      4, True, True)
     intensity = _spelled(np.concatenate([b.intensity for b in full]) if len(full) > 1 else full[0].intensity,
                          3, True, True)
-    out: list[list[str]] = []
-    names_of: list[list[str]] = []
     a = 0
-    for (enc, b), n in zip(pairs, sizes):
-        if not n:
-            out.append([])
-            names_of.append([])
-            continue
-        per = len(enc.canonical_names)
-        texts, viseme = enc._format(b, probs[a * per:(a + n) * per], intensity[a:a + n])
-        out.append(texts)
-        if with_names:
-            names_of.append([enc.names[v] for v in viseme])
-        a += n
-    return (out, names_of) if with_names else out
+    for j, ((enc, b), n) in enumerate(zip(pairs, sizes)):
+        if n:
+            per = len(enc.canonical_names)
+            texts_of[j], viseme = enc._format(b, probs[a * per:(a + n) * per], intensity[a:a + n])
+            names_of[j] = [enc.names[v] for v in viseme]
+            a += n
+    return texts_of, names_of
+
+
+def _ws_text_header(n: int) -> bytes:
+    """The header of an unmasked, final websocket text frame of ``n`` bytes (RFC 6455 5.2)."""
+    if n < 126:
+        return bytes((0x81, n))
+    if n < 65536:
+        return bytes((0x81, 126)) + n.to_bytes(2, "big")
+    return bytes((0x81, 127)) + n.to_bytes(8, "big")
 
 
 def ws_text_frames(texts: Sequence[str]) -> bytes:
     """Texts as consecutive unmasked, uncompressed websocket text frames (RFC 6455 5.2), the
     bytes a server writes for each: a server's frames are the same for every recipient, so one
     event is framed once and written to the publisher and every watcher as it is."""
-    if len(texts) == 1 and (n := len(data := texts[0].encode("utf-8"))) < 65536:   # most live pushes
-        return (bytes((0x81, n)) if n < 126 else bytes((0x81, 126, n >> 8, n & 0xFF))) + data
+    if len(texts) == 1:   # most live pushes: one frame, no list to join
+        data = texts[0].encode("utf-8")
+        return _ws_text_header(len(data)) + data
     out = []
     for text in texts:
         data = text.encode("utf-8")
-        n = len(data)
-        if n < 126:
-            out.append(bytes((0x81, n)))
-        elif n < 65536:
-            out.append(bytes((0x81, 126)) + n.to_bytes(2, "big"))
-        else:
-            out.append(bytes((0x81, 127)) + n.to_bytes(8, "big"))
-        out.append(data)
+        out += (_ws_text_header(len(data)), data)
     return b"".join(out)
 
 

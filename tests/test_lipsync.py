@@ -128,7 +128,7 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
     every stream exactly the blocks its own pushes give, through pauses, from the first hop,
     and when a stream leaves the batch for a push of another size and comes back; with the
     state refreshed every 2.5 s too (``refresh_hops``), so refreshes fall inside rounds; at
-    12 and 24 fps (frames read straight from the new hops) and 30 (with the hold pass)."""
+    12, 24 and 30 fps (30 with the hold pass; at 12 a push often shows no frame)."""
     from live2d_sync.engine import lipsync
     from live2d_sync.engine.lipsync import push_many_blocks
     if refresh_hops:
@@ -152,7 +152,7 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
     calls, finished = [], []
     real, real_finish = lipsync._read_level_many, lipsync._finish_many
     monkeypatch.setattr(lipsync, "_read_level_many", lambda s, f: calls.append(len(s)) or real(s, f))
-    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p, e=False: finished.append(len(s)) or real_finish(s, p, e))
+    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: finished.append(len(s)) or real_finish(s, p))
     for sizes in plan:
         chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
         got = push_many_blocks(list(zip(many, chunks)))

@@ -696,7 +696,7 @@ def test_concurrent_streams_batched_exactly(srv, monkeypatch):
     rate2, chunks2 = pcm16_chunks(CLIP2)
     together = []
     real = lipsync._finish_many
-    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p, e=False: together.append(len(s)) or real(s, p, e))
+    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: together.append(len(s)) or real(s, p))
 
     async def go():
         return await asyncio.gather(*(publish(f"{srv.ws_url}/v1/stream?room=batch{i}",

@@ -219,11 +219,11 @@ class LipSync:
         self._rest = RestOnSilence(timeline)
         self._filter = NoiseFilter(timeline, self._closed_index)
         self._hold = MinimumHold(timeline, fps)
-        # What a round's array stages group streams by: their settings, one shared tuple for
-        # equal settings (so a stage compares one id); None where a subclass changes a step
-        # those stages stand in for, so it always takes its own calls.
+        # What a round's array stages group streams by: their settings (by identity); None
+        # where a subclass changes a step those stages stand in for, so it always takes its
+        # own calls.
         key = (id(self.model), id(info.features), id(timeline), fps, mouth_set, self._closed_gain)
-        self._round_key = _intern_round_key(key) if _batches_as_arrays(type(self)) else None
+        self._round_key = key if _batches_as_arrays(type(self)) else None
         self.reset()
 
     @property
@@ -452,10 +452,7 @@ class LipSync:
         level_all = self._hop_level[:n]
         del self._hop_level[:n]
         self._hop_probs = [probs_all[n:]]
-        self._final_labels = np.concatenate([self._final_labels, out])
-        self._final_probs = np.concatenate([self._final_probs, probs_all[:n]])
-        self._final_intensity = np.concatenate([self._final_intensity, self._intensity(level_all[:n])])
-        self._hops_final += n
+        self._append_final(out, probs_all[:n], self._intensity(level_all[:n]))
 
     # --- frame level -----------------------------------------------------------------------
 
@@ -518,23 +515,33 @@ class LipSync:
             return (k + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
         return (np.asarray(k) + 0.5) * 1000.0 / self.fps // self.features_cfg.hop_ms
 
-    def _first_unfinal_frame(self) -> int:
-        """The first output frame (not before the next to emit) whose hop is not final yet: a
-        closed-form guess, then the same floor arithmetic as _hop_of decides the edge exactly."""
-        fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
-        k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
-        while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
-            k_end -= 1
-        while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
-            k_end += 1
-        return k_end
+    def _append_final(self, labels: np.ndarray, probs: np.ndarray, intensity: np.ndarray) -> None:
+        """Hops that became final, after the final hops still kept: their mouths, canonical
+        probabilities and openings. A live push's frames leave none kept, so the new arrays
+        are then kept as they are (views of the round's arrays), not copied into new ones."""
+        if len(self._final_labels):
+            self._final_labels = np.concatenate([self._final_labels, labels])
+            self._final_probs = np.concatenate([self._final_probs, probs])
+            self._final_intensity = np.concatenate([self._final_intensity, intensity])
+        else:
+            self._final_labels, self._final_probs, self._final_intensity = labels, probs, intensity
+        self._hops_final += len(labels)
 
     def _emit_frames(self, n_frames_total: int | None) -> FrameBlock:
         """Output frames whose hop is final (at the end: every remaining frame up to the total)."""
         # _hop_of's int form written out (the same float64 arithmetic): a live push calls it a
         # few times per stream.
         fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
-        k_end = self._first_unfinal_frame() if n_frames_total is None else max(k0, n_frames_total)
+        if n_frames_total is None:
+            # The first frame whose hop is not final yet: a closed-form guess, then the same
+            # floor arithmetic as _hop_of decides the edge exactly.
+            k_end = max(k0, math.ceil(hops_final * hop_ms * fps / 1000 - 0.5))
+            while k_end > k0 and ((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hops_final:
+                k_end -= 1
+            while (k_end + 0.5) * 1000.0 / fps // hop_ms < hops_final:
+                k_end += 1
+        else:
+            k_end = max(k0, n_frames_total)
         if k_end <= k0:
             return FrameBlock.empty(k0)
         # At the very end resampling can leave a frame centre just past the last hop.
@@ -558,37 +565,6 @@ class LipSync:
             self._final_probs = self._final_probs[drop:]
             self._final_intensity = self._final_intensity[drop:]
             self._final_start += drop
-        return block
-
-    def _emit_new(self, labels: np.ndarray, probs: np.ndarray, intensity: np.ndarray) -> FrameBlock:
-        """:meth:`_emit_frames` (live, no hold pass) right after ``labels``, ``probs`` and
-        ``intensity`` (k hops, already counted in ``_hops_final``) became final: when the frames
-        shown and the hops kept fall in the new hops, they are read from (views of) these
-        arrays instead of from their concatenation with the hops kept before."""
-        m = len(self._final_labels)
-        fps, hop_ms, hops_final, k0 = self.fps, self.features_cfg.hop_ms, self._hops_final, self._frames_out
-        k_end = self._first_unfinal_frame()
-        start = self._final_start
-        first = int((k0 + 0.5) * 1000.0 / fps // hop_ms) - start     # the first frame's hop
-        drop = max(0, min(int((k_end + 0.5) * 1000.0 / fps // hop_ms), hops_final) - start)
-        if k_end <= k0 or first < m or drop < m or k_end - k0 > _QUEUE_HOPS:
-            self._final_labels = np.concatenate([self._final_labels, labels])
-            self._final_probs = np.concatenate([self._final_probs, probs])
-            self._final_intensity = np.concatenate([self._final_intensity, intensity])
-            return self._emit_frames(None)
-        last = hops_final - 1 - start - m
-        if k_end == k0 + 1:       # one frame (most live pushes): its hop is the first's
-            r = min(first - m, last)
-            rel = slice(r, r + 1)
-        else:
-            rel = np.array([min(int((k + 0.5) * 1000.0 / fps // hop_ms) - start - m, last) for k in range(k0, k_end)],
-                           dtype=np.int64)
-        block = FrameBlock(k0, labels[rel], probs[rel], intensity[rel])
-        self._frames_out = k_end
-        self._final_labels = labels[drop - m:]
-        self._final_probs = probs[drop - m:]
-        self._final_intensity = intensity[drop - m:]
-        self._final_start = start + drop
         return block
 
     # --- public ------------------------------------------------------------------------------
@@ -741,16 +717,6 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
 _MANY_STREAMS = 8
 # LipSync's steps that the array stages do for many streams at once.
 _BATCHED_STEPS = ("windows_for", "_read_level", "_pieces", "_cuts", "_model_step", "_finalize_hops")
-_ROUND_KEYS: dict[tuple, tuple] = {}
-# Emptied past this many (settings objects made per stream would otherwise add a key each);
-# streams made before and after a clearing only stop sharing rounds' arrays.
-_MAX_ROUND_KEYS = 4096
-
-
-def _intern_round_key(key: tuple) -> tuple:
-    if len(_ROUND_KEYS) >= _MAX_ROUND_KEYS:
-        _ROUND_KEYS.clear()
-    return _ROUND_KEYS.setdefault(key, key)
 
 
 @lru_cache(maxsize=None)
@@ -856,7 +822,7 @@ def _read_levels(streams: list["LipSync"], feats: list[np.ndarray]) -> list[tupl
     groups: dict[tuple, list[int]] = {}
     for i, (ls, f) in enumerate(zip(streams, feats)):
         if 0 < len(f) <= _QUEUE_HOPS and ls._round_key is not None:
-            groups.setdefault((len(f), id(ls._round_key)), []).append(i)
+            groups.setdefault((len(f), ls._round_key), []).append(i)
     for idx in groups.values():
         if len(idx) >= _MANY_STREAMS:
             for i, r in zip(idx, _read_level_many([streams[i] for i in idx], [feats[i] for i in idx])):
@@ -930,35 +896,26 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
         if (ls._round_key is not None and 0 < n and n + len(ls._filter._pending) <= _QUEUE_HOPS and n == len(f)
                 and ls._peak_db is not None and len(ls._hop_probs) == 1 and ls.timeline.noise_filter
                 and ls._steps >= ls.model.info.delay_hops):
-            key = (n, len(ls._filter._pending), len(ls._hop_probs[0]), id(ls._round_key))
+            key = (n, len(ls._filter._pending), len(ls._hop_probs[0]), ls._round_key)
             groups.setdefault(key, []).append(k)
     done = set()
     for idx in groups.values():
         if len(idx) >= _MANY_STREAMS:
-            group = [items[k][0] for k in idx]
-            emit = all(ls._hold.hold <= 1 for ls in group)
-            blocks = _finish_many(group, [items[k][2] for k in idx], emit)
-            if emit:
-                for k, b in zip(idx, blocks):
-                    out[k] = b
+            _finish_many([items[k][0] for k in idx], [items[k][2] for k in idx])
             done.update(idx)
     for k, (ls, f, p) in enumerate(items):
-        if out[k] is None:
-            out[k] = ls._emit_frames(None) if k in done else ls.frames_from(f, p)
+        out[k] = ls._emit_frames(None) if k in done else ls.frames_from(f, p)
     return out
 
 
-def _finish_many(streams: list["LipSync"], probs: list[np.ndarray], emit: bool = False) -> list[FrameBlock]:
+def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
     """:meth:`LipSync._model_step` then :meth:`LipSync._finalize_hops` (not final) of streams
     that share their settings, each with n new model outputs, n hops to decide and L0 hops
     waiting in the noise filter, on (streams, hops) arrays. The same operations as one stream's
     calls on each row: matmul over a stack runs the product slice by slice (bit-equal to one
     stream's), argmax, :meth:`NoiseFilter.push_many`, and the peak's decay with np.where for
-    the conditionals before :func:`_mouth_opening`. With ``emit`` (streams with no hold pass)
-    it also returns each stream's :meth:`LipSync._emit_frames`, read from the new hops'
-    arrays (:meth:`LipSync._emit_new`)."""
+    the conditionals before :func:`_mouth_opening`."""
     ls0, n = streams[0], len(probs[0])
-    blocks: list[FrameBlock] = []
     # _model_step (every stream past its first d steps: no output is skipped).
     levels, silent = [], []
     for ls in streams:
@@ -985,7 +942,7 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray], emit: bool =
         for s, ls in enumerate(streams):
             ls._hop_probs = [probs_all[s]]
             ls._hop_level = rows[s]
-        return [ls._emit_frames(None) for ls in streams] if emit else blocks
+        return
     # _intensity_few over every stream: the peak's decay a hop at a time, then the opening.
     lv = np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2)
     db, floor = lv[:, :, 0] * DB_PER_LOG, lv[:, :, 1] * DB_PER_LOG
@@ -997,19 +954,11 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray], emit: bool =
         peak = np.where(q > db[:, i], q, db[:, i])
         peaks[:, i] = peak
     opening = _mouth_opening(db, peaks, floor)
-    new_probs = probs_all[:, :k]
     for s, (ls, pk) in enumerate(zip(streams, peak.tolist())):
         ls._peak_db = pk
         ls._hop_probs = [probs_all[s, k:]]
         ls._hop_level = rows[s][k:]
-        ls._hops_final += k
-        if emit:
-            blocks.append(ls._emit_new(decided[s], new_probs[s], opening[s]))
-        else:
-            ls._final_labels = np.concatenate([ls._final_labels, decided[s]])
-            ls._final_probs = np.concatenate([ls._final_probs, new_probs[s]])
-            ls._final_intensity = np.concatenate([ls._final_intensity, opening[s]])
-    return blocks
+        ls._append_final(decided[s], probs_all[s, :k], opening[s])
 
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
