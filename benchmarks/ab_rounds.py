@@ -30,6 +30,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from bench_latency import speech  # noqa: E402
+from bench_rounds import push_sizes  # noqa: E402
 from machine import describe  # noqa: E402
 
 # The server modules the encoding needs; their absolute imports of the engine are renamed.
@@ -58,6 +59,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=1500)
     ap.add_argument("--warmup", type=int, default=50, help="rounds run first and not counted")
     ap.add_argument("--chunk-ms", type=int, default=40)
+    ap.add_argument("--ragged", type=float, default=0.04,
+                    help="the fraction of pushes of 1.5 or 0.5 chunks, as a server's (0: every push one chunk)")
     ap.add_argument("--paced", action="store_true",
                     help="a pair of rounds every --chunk-ms, sleeping between, as the server's rounds come")
     a = ap.parse_args()
@@ -65,7 +68,9 @@ def main():
     chunk = rate * a.chunk_ms // 1000
     total = a.warmup + a.rounds
     audio = speech(total * a.chunk_ms / 1000 + 60, rate).astype(np.float32) / np.float32(32768)
-    offsets = [int(i * 4.7 * rate) % (len(audio) - total * chunk) for i in range(a.n)]
+    offsets = [int(i * 4.7 * rate) % (len(audio) - (total + 1) * chunk) for i in range(a.n)]
+    sizes = push_sizes(a.n, total, chunk, a.ragged)
+    ends = np.asarray(offsets) + np.cumsum(sizes, axis=0)           # (rounds, streams)
     with tempfile.TemporaryDirectory() as tmp:
         sys.path.insert(0, tmp)
         sides = {}
@@ -81,14 +86,14 @@ def main():
                 time.sleep(wait)
             for tag in ("a", "b") if r % 2 == 0 else ("b", "a"):
                 push, encode, streams = sides[tag]
-                work = [(s, audio[o + r * chunk:o + (r + 1) * chunk]) for s, o in zip(streams, offsets)]
+                work = [(s, audio[e - m:e]) for s, e, m in zip(streams, ends[r].tolist(), sizes[r].tolist())]
                 t = time.thread_time()
                 blocks = push(work)
                 t1 = time.thread_time()
                 encode([(s, [b]) for s, b in zip(streams, blocks)])
                 push_cpu[tag][r], enc_cpu[tag][r] = t1 - t, time.thread_time() - t1
     print(describe())
-    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {a.rounds} rounds each after {a.warmup}, taking turns"
+    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes ({a.ragged:.0%} ragged), {a.rounds} rounds each after {a.warmup}, taking turns"
           f"{', a pair every ' + str(a.chunk_ms) + ' ms' if a.paced else ''}\n")
     print("| checkout | push_many_blocks µs per stream-push | encode_round µs | both |")
     print("|---|---|---|---|")

@@ -28,6 +28,21 @@ from bench_latency import speech  # noqa: E402
 from machine import describe  # noqa: E402
 
 
+def push_sizes(n_streams: int, n_rounds: int, chunk: int, ragged: float) -> np.ndarray:
+    """(n_rounds, n_streams) samples each stream pushes each round: ``chunk``, except that a
+    fraction ``ragged`` of the pushes come in pairs of 1.5 and 0.5 chunks, as in a server whose
+    20 ms messages sometimes fall on a round's edge (2026-12-24, 40 streams: 4 % of pushes
+    carried 20 or 60 ms, not 40). Each stream's audio stays the same on the whole."""
+    sizes = np.full((n_rounds, n_streams), chunk, dtype=np.int64)
+    if ragged > 0:
+        every = max(2, round(2 / ragged))
+        r, i = np.meshgrid(np.arange(n_rounds), np.arange(n_streams), indexing="ij")
+        phase = (r + 7 * i) % every
+        sizes[phase == 0] = chunk + chunk // 2
+        sizes[phase == 1] = chunk - chunk // 2
+    return sizes
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=40)
@@ -35,6 +50,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--ragged", type=float, default=0.04,
+                    help="the fraction of pushes of 1.5 or 0.5 chunks, as a server's (0: every push one chunk)")
     ap.add_argument("--paced", action="store_true",
                     help="start a round every --chunk-ms and sleep between, as the server does, instead of back to back")
     ap.add_argument("--spin", action="store_true",
@@ -49,7 +66,9 @@ def main():
     chunk = rate * a.chunk_ms // 1000
     n_rounds = int(a.seconds * 1000) // a.chunk_ms
     model = LipSync().model
-    offsets = [int(i * 4.7 * rate) % (len(audio) - n_rounds * chunk) for i in range(a.n)]
+    offsets = [int(i * 4.7 * rate) % (len(audio) - (n_rounds + 1) * chunk) for i in range(a.n)]
+    sizes = push_sizes(a.n, n_rounds, chunk, a.ragged)
+    ends = np.asarray(offsets) + np.cumsum(sizes, axis=0)           # (rounds, streams)
 
     def run(timed):
         streams = [LipSync(rate, model=model) for _ in range(a.n)]
@@ -62,7 +81,7 @@ def main():
                         pass
                 else:
                     time.sleep(wait)
-            work = [(s, audio[o + r * chunk:o + (r + 1) * chunk]) for s, o in zip(streams, offsets)]
+            work = [(s, audio[e - m:e]) for s, e, m in zip(streams, ends[r].tolist(), sizes[r].tolist())]
             t = time.thread_time()
             blocks = push_many_blocks(work)
             t1 = time.thread_time()
@@ -95,7 +114,7 @@ def main():
 
     model.run = timed_run
     print(describe())
-    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes, {n_rounds} rounds{(' paced in real time' + (', spinning between' if a.spin else '')) if a.paced else ''}, load {os.getloadavg()[0]:.2f}\n")
+    print(f"\nN = {a.n} streams, {a.chunk_ms} ms pushes ({a.ragged:.0%} ragged), {n_rounds} rounds{(' paced in real time' + (', spinning between' if a.spin else '')) if a.paced else ''}, load {os.getloadavg()[0]:.2f}\n")
     print("| repeat | push_many_blocks µs per stream-push (p50 round) | mean | of which model |"
           " encode_round µs per stream-push | ms CPU per stream-second (both) |")
     print("|---|---|---|---|---|---|")

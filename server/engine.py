@@ -401,6 +401,34 @@ class StreamJob:
         return out[0] if len(out) == 1 else np.concatenate(out)
 
 
+class RoundClock:
+    """When the engine's next round is due. A round of ``full_streams`` or more streams is due
+    ``period_s`` after the last one was due, not after it began, so the worker's late wake-ups
+    do not add up to rounds longer than the period (in which a stream's 20 ms messages would
+    go three to a round now and then, a push the engine's array stages take alone); fewer
+    streams wait proportionally less. Re-anchored at a round that starts a period or more late
+    (after a pause, or after rounds longer than the period)."""
+
+    def __init__(self, period_s: float, full_streams: int):
+        self.period_s = period_s
+        self.full_streams = full_streams
+        self._due: float | None = None        # when the next round is due (None: at once)
+        self._period = 0.0                    # the wait that made it due
+
+    def due(self) -> float | None:
+        return self._due
+
+    def started(self, t: float, streams: int) -> None:
+        """A round of ``streams`` streams began at ``t`` (perf_counter seconds)."""
+        period = self.period_s * min(1.0, streams / self.full_streams)
+        if not period or not streams:
+            self._due = None
+            return
+        on_time = self._due is not None and t - self._due < self._period
+        self._due = (self._due if on_time else t) + period
+        self._period = period
+
+
 class EngineWorker:
     # Rounds start at most every ROUND_PERIOD_MS once a round carries FULL_PACE_STREAMS streams
     # (proportionally less for fewer, so a lone stream waits ~2 ms): the engine's cost is
@@ -412,8 +440,7 @@ class EngineWorker:
     def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None,
                  processes: int = 1, fill_streams: int | None = None):
         self.round_period_s = (self.ROUND_PERIOD_MS if round_period_ms is None else round_period_ms) / 1000.0
-        self._last_start: float | None = None
-        self._last_size = 0
+        self._clock = RoundClock(self.round_period_s, self.FULL_PACE_STREAMS)
         if backend not in BACKENDS:
             raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
         self.backend = ProcessBackend(processes, fill_streams) if backend == "process" else ThreadBackend()
@@ -523,11 +550,9 @@ class EngineWorker:
         assert self._wake is not None and self._loop is not None
         while True:
             await self._wake.wait()
-            if self.round_period_s > 0 and self._last_start is not None and self._last_size:
-                wait = self._last_start + self.round_period_s * min(1.0, self._last_size / self.FULL_PACE_STREAMS) \
-                    - time.perf_counter()
-                if wait > 0.0005:
-                    await asyncio.sleep(wait)
+            due = self._clock.due()
+            if due is not None and (wait := due - time.perf_counter()) > 0.0005:
+                await asyncio.sleep(wait)
             self._wake.clear()
             calls, self._calls = self._calls, []
             drops, self._drops = self._drops, []
@@ -551,7 +576,7 @@ class EngineWorker:
             if not work and not calls and not drops:
                 continue
             t0 = time.perf_counter()
-            self._last_start, self._last_size = t0, len(work)
+            self._clock.started(t0, len(work))
             try:
                 call_results, results = await self._loop.run_in_executor(
                     self._executor, self._thread_round, calls, [(j.stream, x, f) for j, x, f in work], drops)

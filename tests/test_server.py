@@ -801,3 +801,26 @@ def test_serve_refuses_a_character_that_does_not_exist():
                        capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[1])
     assert r.returncode == 2 and "mochii" in r.stderr and "mochi" in r.stderr.replace("mochii", "")
     assert "serving on" not in r.stdout
+
+
+def test_rounds_keep_their_period_when_the_worker_wakes_late():
+    """The engine's rounds stay on a 40 ms grid however late each wake-up is, so a stream's
+    20 ms messages go two to a round (rounds that drifted to 41 ms gave one push in 20 three
+    messages); a round a period late or more, or one of few streams, starts a new grid."""
+    from server.engine import RoundClock
+    clock = RoundClock(0.040, full_streams=16)
+    assert clock.due() is None                        # the first round starts at once
+    t, starts = 10.0, []
+    for k in range(100):
+        starts.append(t)
+        clock.started(t, 40)
+        t = clock.due() + 0.0005 + 0.0015 * (k % 3)   # woken 0.5-3.5 ms late
+    assert starts[-1] - starts[0] < 99 * 0.040 + 0.004
+    assert all(abs(b - a - 0.040) < 0.004 for a, b in zip(starts, starts[1:]))
+    due = clock.due()
+    clock.started(due + 0.5, 40)                      # after a pause: a new grid from there
+    assert clock.due() == pytest.approx(due + 0.540)
+    clock.started(clock.due() + 0.001, 4)             # 4 streams wait a quarter of the period
+    assert clock.due() == pytest.approx(due + 0.550)
+    clock.started(clock.due(), 0)                     # a round of new streams only: none waits
+    assert clock.due() is None

@@ -86,6 +86,32 @@ def test_voice_level_is_the_window_max_and_min_in_any_chunking(values, w, chunks
         assert np.array_equal(np.concatenate([g[k] for g in got]), want[k])
 
 
+def test_voice_level_is_the_same_whichever_way_each_push_goes():
+    """A live stream's pushes go the queue way alone, the array way with a server round's other
+    streams (VoiceLevel.push_many) or the file way, from one push to the next: every hop reads
+    the same loudest and quietest value of its window as one pass over the whole, ties included."""
+    rng = np.random.default_rng(7)
+    for _ in range(400):
+        w = int(rng.integers(1, 40))
+        x = rng.integers(-6, 7, size=int(rng.integers(0, 250))).astype(np.float64)
+        want = [np.array([fn.reduce(x[max(0, i - w + 1):i + 1]) for i in range(len(x))]) for fn in (np.maximum, np.minimum)]
+        level, other, got, i = timeline.VoiceLevel(w), timeline.VoiceLevel(w), [], 0
+        while i < len(x):
+            way, part = rng.choice(["queue", "rows", "file"]), x[i:i + int(rng.integers(1, 90))]
+            if way == "rows" and len(part) <= w:
+                peak, floor = timeline.VoiceLevel.push_many([other, level], np.stack([part[::-1], part]))
+                got.append((peak[1], floor[1]))
+            elif way == "file" and len(part) > timeline._QUEUE_HOPS:
+                got.append(level(part))
+            else:
+                # The queue way, a few hops at a time as a live push brings them.
+                for k in range(0, len(part), 4):
+                    got.append(tuple(np.array(v) for v in zip(*level.push_values(part[k:k + 4].tolist()))))
+            i += len(part)
+        for k in range(2):
+            assert np.array_equal(np.concatenate([g[k] for g in got] + [np.zeros(0)]), want[k])
+
+
 def _log_energy(dbfs):
     """Log-energy of a 25 ms window (400 samples) at this RMS level, as the features compute it."""
     return np.log(400 * (10 ** (np.asarray(dbfs, dtype=np.float64) / 20)) ** 2)

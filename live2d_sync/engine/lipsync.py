@@ -680,7 +680,8 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
     side by side -> each one's (probabilities, final state).
 
     Up to ``max_rows`` rows run at once; a call runs as many steps as the nearest end of a
-    row, so no row is ever padded and every row's final state is exact, and a finished row's
+    row (once no row waits for a place: as many as do the most work, the shorter rows waiting),
+    so no row is ever padded and every row's final state is exact, and a finished row's
     place is taken by the next. ONNX Runtime's LSTM gives a row the same values whatever its
     batch and however its steps are split into calls, so this changes no value.
     """
@@ -693,12 +694,19 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
         while todo and len(active) < max_rows:
             i = todo.pop(0)
             active.append([i, 0, *rows[i][1]])
-        steps = min([CALL_STEPS] + [len(rows[a[0]][0]) - a[1] for a in active])
-        x = np.stack([rows[a[0]][0][a[1]:a[1] + steps] for a in active])
-        probs, (h, c) = model.run(x, (np.concatenate([a[2] for a in active], axis=1),
-                                      np.concatenate([a[3] for a in active], axis=1)))
-        still = []
-        for r, a in enumerate(active):
+        left = [min(CALL_STEPS, len(rows[a[0]][0]) - a[1]) for a in active]
+        steps = min(left)
+        if not todo and max(left) > steps:
+            # Every row is running (a server's round): the steps that do the most rows' work
+            # in one call, the rows with fewer left waiting for the next. A round's few rows of
+            # 2 or 6 hops among 4-hop ones then cost one short call, not every row's call cut short.
+            steps = max(sorted(set(left)), key=lambda n: n * sum(k >= n for k in left))
+        run = [a for a, k in zip(active, left) if k >= steps]
+        x = np.stack([rows[a[0]][0][a[1]:a[1] + steps] for a in run])
+        probs, (h, c) = model.run(x, (np.concatenate([a[2] for a in run], axis=1),
+                                      np.concatenate([a[3] for a in run], axis=1)))
+        still = [a for a, k in zip(active, left) if k < steps]
+        for r, a in enumerate(run):
             outs[a[0]].append(probs[r])
             a[1] += steps
             a[2], a[3] = h[:, r:r + 1], c[:, r:r + 1]   # views: a state is only read (concatenated) later
