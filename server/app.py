@@ -429,7 +429,7 @@ class _Publisher:
         if len(data) > limits.max_message_bytes:
             raise ProtocolError("too_large", f"audio message of {len(data)} bytes is over the limit of "
                                 f"{limits.max_message_bytes}: send smaller chunks (20 ms is typical)")
-        x = self.decoder.feed(data)
+        x = self.decoder.feed_block(data)
         wait_s = self.governor.wait_s(self.decoder.samples, time.monotonic())
         if wait_s > 0:
             await asyncio.sleep(wait_s)

@@ -19,7 +19,8 @@ Streams of a round are pushed together with the engine's ``push_many_blocks([(st
 samples)])``, which runs their LSTM steps as one batched call per time step (falling back to
 one ``push_block`` per stream where the engine has no ``push_many_blocks``). Each stream's new
 frames are encoded as viseme event texts where the round ran (``encode_blocks``), so the event
-loop only sends them.
+loop only sends them. 16-bit mono audio, the usual, also goes there as it came, its bytes
+decoded by the round for all its streams at once (``samples_in``).
 """
 from __future__ import annotations
 
@@ -96,11 +97,23 @@ def encode_round(entries: list[tuple[Any, list]]) -> list[tuple[int, list[str], 
 EMPTY: tuple[int, list[str], list[str], bytes] = (0, [], [], b"")
 
 
-def run_round(work: list[tuple[Any, np.ndarray | None, bool]], batched=None) -> list[tuple[Any, BaseException | None]]:
+def samples_in(x: np.ndarray | bytes) -> int:
+    """Samples in a block of a stream's audio: float32 samples, or the bytes of 16-bit
+    little-endian mono ones (PcmDecoder.feed_block), which the round decodes."""
+    return len(x) >> 1 if type(x) is bytes else len(x)
+
+
+def run_round(work: list[tuple[Any, np.ndarray | bytes | None, bool]], batched=None) -> list[tuple[Any, BaseException | None]]:
     """[(stream, audio or None, flush)] -> [((first frame, texts, mouths), None) or (None, error)],
     one per entry: the frames each stream's push (and flush) made, as encoded viseme events.
 
     One stream's failure is that stream's error only."""
+    raw = [i for i, (_, x, _) in enumerate(work) if type(x) is bytes]
+    if raw:
+        from .protocol import pcm16_samples
+        work = list(work)
+        for i, x in zip(raw, pcm16_samples([work[i][1] for i in raw])):
+            work[i] = (work[i][0], x, work[i][2])
     blocks: list[list] = [[] for _ in work]
     errors: list[BaseException | None] = [None] * len(work)
     pushes = [(i, s, x) for i, (s, x, _) in enumerate(work) if x is not None]
@@ -375,7 +388,7 @@ class StreamJob:
         self.stream = stream
         self.on_frames = on_frames
         self.max_round_samples = max_round_samples
-        self.pending: deque[np.ndarray] = deque()
+        self.pending: deque[np.ndarray | bytes] = deque()   # blocks as samples_in() counts them
         self.pending_samples = 0
         self.flush_future: asyncio.Future | None = None
         self.error: BaseException | None = None
@@ -384,21 +397,24 @@ class StreamJob:
         self.drained.set()
         self.fed_s: deque[float] = deque()  # when each waiting block arrived, for queue-wait stats
 
-    def take(self) -> np.ndarray | None:
-        """Up to max_round_samples of waiting audio (None if there is none)."""
+    def take(self) -> np.ndarray | bytes | None:
+        """Up to max_round_samples of waiting audio, as one block (None if there is none)."""
         if not self.pending:
             return None
         out, n = [], 0
         while self.pending and n < self.max_round_samples:
             x = self.pending.popleft()
-            room = self.max_round_samples - n
-            if len(x) > room:
-                self.pending.appendleft(x[room:])
-                x = x[:room]
+            room, m = self.max_round_samples - n, samples_in(x)
+            if m > room:
+                cut = 2 * room if type(x) is bytes else room
+                self.pending.appendleft(x[cut:])
+                x, m = x[:cut], room
             out.append(x)
-            n += len(x)
+            n += m
         self.pending_samples -= n
-        return out[0] if len(out) == 1 else np.concatenate(out)
+        if len(out) == 1:
+            return out[0]
+        return b"".join(out) if type(out[0]) is bytes else np.concatenate(out)
 
 
 class RoundClock:
@@ -497,14 +513,15 @@ class EngineWorker:
             max_round_ms: float = 250.0) -> StreamJob:
         return StreamJob(stream, on_frames, max(1, int(sample_rate * max_round_ms / 1000)))
 
-    def feed(self, job: StreamJob, samples: np.ndarray) -> None:
-        """Queue audio for the stream's next round; never blocks."""
+    def feed(self, job: StreamJob, samples: np.ndarray | bytes) -> None:
+        """Queue audio for the stream's next round (float32 samples, or the bytes of 16-bit
+        mono ones: see samples_in); never blocks."""
         if job.error is not None:
             raise job.error
         if job.closed or not len(samples):
             return
         job.pending.append(samples)
-        job.pending_samples += len(samples)
+        job.pending_samples += samples_in(samples)
         job.fed_s.append(time.perf_counter())
         job.drained.clear()
         self._jobs.add(job)
@@ -595,7 +612,7 @@ class EngineWorker:
                     fut.set_exception(exc) if exc is not None else fut.set_result(value)
             for (job, x, flush), (frames, exc) in zip(work, results):
                 if x is not None:
-                    self.push_ms_audio.append(1000.0 * len(x) / max(1, job.stream.sample_rate))
+                    self.push_ms_audio.append(1000.0 * samples_in(x) / max(1, job.stream.sample_rate))
                 if job.closed:
                     continue
                 if exc is not None:

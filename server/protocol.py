@@ -249,6 +249,25 @@ def parse_control(text: str | bytes, limits: Limits = Limits()) -> dict[str, Any
     raise ProtocolError("bad_message", f'unknown message type {t!r} during a stream (expected binary audio or {{"type": "end"}})')
 
 
+PCM16_SCALE = np.float32(1 / 32768)
+
+
+def pcm16_samples(blocks: list[bytes]) -> list[np.ndarray]:
+    """Blocks of 16-bit little-endian mono samples -> their float32 samples in [-1, 1). Blocks
+    of one length are decoded as one (blocks, samples) array (an engine round's streams), with
+    the same values as one at a time."""
+    out: list = [None] * len(blocks)
+    by_len: dict[int, list[int]] = {}
+    for i, b in enumerate(blocks):
+        by_len.setdefault(len(b), []).append(i)
+    for n, idx in by_len.items():
+        raw = np.frombuffer(blocks[idx[0]] if len(idx) == 1 else b"".join([blocks[i] for i in idx]), "<i2")
+        rows = (raw.astype(np.float32) * PCM16_SCALE).reshape(len(idx), n // 2)
+        for i, row in zip(idx, rows):
+            out[i] = row
+    return out
+
+
 class PcmDecoder:
     """Little-endian interleaved samples -> float32 mono.
 
@@ -275,7 +294,7 @@ class PcmDecoder:
             return np.zeros(0, np.float32)
         raw = np.frombuffer(data, dtype=self._dtype, count=usable // self._dtype.itemsize)
         if self.hello.format == "pcm16":
-            x = raw.astype(np.float32) * np.float32(1 / 32768)
+            x = raw.astype(np.float32) * PCM16_SCALE
         else:
             if not np.isfinite(raw).all():
                 raise ProtocolError("bad_audio", "f32 audio contains NaN or infinity")
@@ -285,6 +304,24 @@ class PcmDecoder:
             x = x.reshape(-1, self.hello.channels).mean(axis=1, dtype=np.float32)
         self.samples += len(x)
         return x
+
+    def feed_block(self, data: bytes) -> np.ndarray | bytes:
+        """:meth:`feed`, except that 16-bit mono audio comes back as the bytes of its whole
+        samples, decoded where the engine runs (:func:`pcm16_samples`, a round's streams at
+        once) instead of on the event loop, message by message."""
+        if self.hello.format != "pcm16" or self.hello.channels != 1:
+            return self.feed(data)
+        if self._carry:
+            data = self._carry + data
+        elif type(data) is not bytes:
+            data = bytes(data)
+        usable = len(data) & ~1
+        self.samples += usable >> 1
+        if usable == len(data):
+            self._carry = b""
+            return data
+        self._carry = data[usable:]
+        return data[:usable]
 
 
 class RateGovernor:

@@ -305,3 +305,25 @@ def test_ws_text_frames_are_rfc6455_text_frames():
     for text in ["", "a", "x" * 125, "x" * 126, "é" * 70, "x" * 65535, "x" * 65536]:
         assert parse(ws_text_frames([text])) == [text]
     assert ws_text_frames([]) == b""
+
+
+def test_pcm16_blocks_decode_where_the_engine_runs_to_the_same_samples():
+    """16-bit mono comes off the socket as the bytes of its whole samples (a split sample
+    carried over), and a round decodes many streams' blocks at once to exactly what decoding
+    each message would give; other formats are decoded at once, as before."""
+    from server.protocol import pcm16_samples
+    rng = np.random.default_rng(3)
+    data = rng.integers(-32768, 32767, 2000, dtype=np.int16).astype("<i2").tobytes()
+    d = PcmDecoder(Hello(16000))
+    blocks = [d.feed_block(data[i:i + 641]) for i in range(0, len(data), 641)]
+    assert all(type(b) is bytes and len(b) % 2 == 0 for b in blocks) and d.pending_bytes == 0
+    assert d.samples == 2000 and b"".join(blocks) == data
+    whole = PcmDecoder(Hello(16000)).feed(data)
+    assert np.array_equal(np.concatenate(pcm16_samples(blocks)), whole)
+    # Streams of one round, several of one length: each gets its own samples.
+    rounds = [data[:640], data[640:1280], data[1280:1600], data[1600:2240]]
+    got = pcm16_samples(rounds)
+    assert [len(g) for g in got] == [320, 320, 160, 320]
+    assert all(np.array_equal(g, PcmDecoder(Hello(16000)).feed(r)) for g, r in zip(got, rounds))
+    f32 = PcmDecoder(Hello(16000, format="f32")).feed_block(np.zeros(4, "<f4").tobytes())
+    assert isinstance(f32, np.ndarray) and f32.dtype == np.float32

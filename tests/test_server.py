@@ -824,3 +824,20 @@ def test_rounds_keep_their_period_when_the_worker_wakes_late():
     assert clock.due() == pytest.approx(due + 0.550)
     clock.started(clock.due(), 0)                     # a round of new streams only: none waits
     assert clock.due() is None
+
+
+def test_a_round_takes_16_bit_audio_in_whole_samples_up_to_its_limit():
+    """A stream's waiting 16-bit blocks are joined for its round and cut at the round's limit on
+    a sample boundary, the rest waiting for the next round, as float32 blocks are."""
+    from server.engine import StreamJob, samples_in
+    pcm = np.arange(960, dtype="<i2").tobytes()
+    for blocks in ([pcm[:640], pcm[640:1280], pcm[1280:]], [np.arange(320, dtype=np.float32)] * 3):
+        job = StreamJob(None, lambda frames: None, max_round_samples=500)
+        for b in blocks:
+            job.pending.append(b)
+            job.pending_samples += samples_in(b)
+        first, second = job.take(), job.take()
+        assert samples_in(first) == 500 and samples_in(second) == 460 and job.take() is None
+        assert job.pending_samples == 0
+        if type(first) is bytes:
+            assert first + second == pcm
