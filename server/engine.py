@@ -395,19 +395,28 @@ class StreamJob:
         self.closed = False
         self.drained = asyncio.Event()
         self.drained.set()
-        self.fed_s: deque[float] = deque()  # when each waiting block arrived, for queue-wait stats
+        self.fed_s: deque[float] = deque()  # when each waiting block arrived (perf_counter), block by block
 
-    def take(self) -> np.ndarray | bytes | None:
-        """Up to max_round_samples of waiting audio, as one block (None if there is none)."""
+    def take(self, now: float = 0.0, round_samples: int = 0) -> np.ndarray | bytes | None:
+        """Up to max_round_samples of waiting audio, as one block (None if there is none).
+
+        With ``round_samples`` (a round period's audio): the newest block, if it came less than
+        HOLD_S before ``now`` and the others hold at least that much, waits for the next round.
+        A stream whose messages arrive just at the round's edge would otherwise push one and
+        three of them by turns, each such push one the engine's array stages take alone; held,
+        it pushes two every round, as a stream whose messages come just after the edge does."""
         if not self.pending:
             return None
+        held = 1 if (round_samples and len(self.pending) > 1 and self.fed_s[-1] > now - HOLD_S
+                     and self.pending_samples - samples_in(self.pending[-1]) >= round_samples) else 0
         out, n = [], 0
-        while self.pending and n < self.max_round_samples:
-            x = self.pending.popleft()
+        while len(self.pending) > held and n < self.max_round_samples:
+            x, fed = self.pending.popleft(), self.fed_s.popleft()
             room, m = self.max_round_samples - n, samples_in(x)
             if m > room:
                 cut = 2 * room if type(x) is bytes else room
                 self.pending.appendleft(x[cut:])
+                self.fed_s.appendleft(fed)
                 x, m = x[:cut], room
             out.append(x)
             n += m
@@ -415,6 +424,12 @@ class StreamJob:
         if len(out) == 1:
             return out[0]
         return b"".join(out) if type(out[0]) is bytes else np.concatenate(out)
+
+
+# How recent a stream's newest message must be to wait for the next round (StreamJob.take): the
+# messages' jitter at a round's edge; a wider margin holds streams that never alternate, each
+# then a round behind for good (docs/performance.md, Load).
+HOLD_S = 0.002
 
 
 class RoundClock:
@@ -433,6 +448,11 @@ class RoundClock:
 
     def due(self) -> float | None:
         return self._due
+
+    @property
+    def period(self) -> float:
+        """The wait that made the next round due, in seconds (0: none)."""
+        return self._period if self._due is not None else 0.0
 
     def started(self, t: float, streams: int) -> None:
         """A round of ``streams`` streams began at ``t`` (perf_counter seconds)."""
@@ -545,6 +565,7 @@ class EngineWorker:
             if self._wake is not None:
                 self._wake.set()       # free its state now, not at the next stream's audio
         job.pending.clear()
+        job.fed_s.clear()
         job.pending_samples = 0
         self._jobs.discard(job)
         job.drained.set()
@@ -575,18 +596,16 @@ class EngineWorker:
             drops, self._drops = self._drops, []
             work = []
             now = time.perf_counter()
+            period = self._clock.period
             for job in list(self._jobs):
-                x = job.take()
+                first_fed = job.fed_s[0] if job.fed_s else now
+                x = job.take(now, 0 if job.flush_future is not None else int(period * job.stream.sample_rate))
                 flush = job.flush_future is not None and not job.pending
                 if x is None and not flush:
                     self._jobs.discard(job)
                     continue
-                if x is not None and job.fed_s:
-                    self.wait_ms.append(1000 * (now - job.fed_s[0]))
-                    if job.pending:
-                        job.fed_s.popleft()
-                    else:
-                        job.fed_s.clear()
+                if x is not None:
+                    self.wait_ms.append(1000 * (now - first_fed))
                 work.append((job, x, flush))
                 if not job.pending and not flush:
                     self._jobs.discard(job)

@@ -835,9 +835,34 @@ def test_a_round_takes_16_bit_audio_in_whole_samples_up_to_its_limit():
         job = StreamJob(None, lambda frames: None, max_round_samples=500)
         for b in blocks:
             job.pending.append(b)
+            job.fed_s.append(0.0)
             job.pending_samples += samples_in(b)
         first, second = job.take(), job.take()
         assert samples_in(first) == 500 and samples_in(second) == 460 and job.take() is None
         assert job.pending_samples == 0
         if type(first) is bytes:
             assert first + second == pcm
+
+
+def test_a_message_at_the_rounds_edge_waits_for_the_next_round():
+    """A stream whose third 20 ms message arrives just before its round (its messages at the
+    rounds' edge) pushes 40 ms and keeps that message for the next round, so its pushes keep
+    the round's size; an older message, a flush or a round of less audio than that takes all."""
+    from server.engine import HOLD_S, StreamJob, samples_in
+    block = np.zeros(320, "<i2").tobytes()
+
+    def job_with(arrived):
+        job = StreamJob(None, lambda frames: None, max_round_samples=4000)
+        for t in arrived:
+            job.pending.append(block)
+            job.fed_s.append(t)
+            job.pending_samples += 320
+        return job
+
+    now = 100.0
+    job = job_with([now - 0.041, now - 0.021, now - 0.001])
+    assert samples_in(job.take(now, round_samples=640)) == 640 and job.pending_samples == 320
+    assert list(job.fed_s) == [now - 0.001]
+    assert samples_in(job_with([now - 0.041, now - 0.021, now - 2 * HOLD_S]).take(now, 640)) == 960
+    assert samples_in(job_with([now - 0.041, now - 0.021, now - 0.001]).take(now, 0)) == 960   # a flush
+    assert samples_in(job_with([now - 0.021, now - 0.001]).take(now, 640)) == 640
