@@ -59,8 +59,8 @@ def main():
     ap.add_argument("--rounds", type=int, default=1500)
     ap.add_argument("--warmup", type=int, default=50, help="rounds run first and not counted")
     ap.add_argument("--chunk-ms", type=int, default=40)
-    ap.add_argument("--ragged", type=float, default=0.04,
-                    help="the fraction of pushes of 1.5 or 0.5 chunks, as a server's (0: every push one chunk)")
+    ap.add_argument("--ragged", type=float, default=0.01,
+                    help="the fraction of pushes of 1.5 or 0.5 chunks (a server's at 40 streams: 0.006-0.009; 0: none)")
     ap.add_argument("--paced", action="store_true",
                     help="a pair of rounds every --chunk-ms, sleeping between, as the server's rounds come")
     a = ap.parse_args()

@@ -32,7 +32,8 @@ def push_sizes(n_streams: int, n_rounds: int, chunk: int, ragged: float) -> np.n
     """(n_rounds, n_streams) samples each stream pushes each round: ``chunk``, except that a
     fraction ``ragged`` of the pushes come in pairs of 1.5 and 0.5 chunks, as in a server whose
     20 ms messages sometimes fall on a round's edge (2026-12-24, 40 streams: 4 % of pushes
-    carried 20 or 60 ms, not 40). Each stream's audio stays the same on the whole."""
+    carried 20 or 60 ms, not 40, and 0.6-0.9 % once such a message waited for the next round).
+    Each stream's audio stays the same on the whole."""
     sizes = np.full((n_rounds, n_streams), chunk, dtype=np.int64)
     if ragged > 0:
         every = max(2, round(2 / ragged))
@@ -50,8 +51,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
-    ap.add_argument("--ragged", type=float, default=0.04,
-                    help="the fraction of pushes of 1.5 or 0.5 chunks, as a server's (0: every push one chunk)")
+    ap.add_argument("--ragged", type=float, default=0.01,
+                    help="the fraction of pushes of 1.5 or 0.5 chunks (a server's at 40 streams: 0.006-0.009; 0: none)")
     ap.add_argument("--paced", action="store_true",
                     help="start a round every --chunk-ms and sleep between, as the server does, instead of back to back")
     ap.add_argument("--spin", action="store_true",
