@@ -12,9 +12,10 @@ watcher got every frame. Server memory is its peak RSS during the run. Server CP
 server process's (and its engine child's) user + system time over the run; "CPU ms per
 stream-second" divides it by the streams' audio (N x seconds), so it is the cost of one live
 stream with its watcher; "of which event loop" is the main thread's share (the network side:
-websocket reads and writes, the protocol's Python), "of which engine processes" the children's
-(with ``--engine process``), the rest being the server's engine thread (with processes: sending
-rounds to the children and reading their answers) and the few others. The client runs in this process, the server in another.
+websocket reads and writes, the protocol's Python, and with engine processes sending them their
+rounds and reading the answers), "of which engine processes" the children's (with ``--engine
+process``), the rest being the server's engine thread (with ``--engine thread``: the rounds
+themselves) and the few others. The client runs in this process, the server in another.
 """
 from __future__ import annotations
 

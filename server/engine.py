@@ -12,8 +12,8 @@ Where a round runs is a *backend*:
 - ``thread``: a worker thread of the server process. Simple; the engine's Python code then
   shares the GIL with the event loop.
 - ``process``: child processes (``serve`` starts one per core), each holding a share of the
-  streams' engine state; a round is one message each way over each child's pipe, and the
-  children run side by side. The event loop keeps its GIL to itself.
+  streams' engine state; a round is one message each way over each child's socket, which the
+  event loop writes and reads itself, and the children run side by side.
 
 Streams of a round are pushed together with the engine's ``push_many_blocks([(stream,
 samples)])``, which runs their LSTM steps as one batched call per time step (falling back to
@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import threading
+import os
+import pickle
+import socket
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -157,6 +159,7 @@ class ThreadBackend:
     """Rounds on the worker thread, streams are engine objects in this process."""
 
     name = "thread"
+    on_loop = False   # its rounds run on the worker thread
     processes = 0   # engine processes: none, the rounds run in the server's own
 
     def __init__(self):
@@ -228,60 +231,140 @@ def _child_main(conn) -> None:
             return
 
 
+class _Link(asyncio.Protocol):
+    """The event loop's end of an engine process's socket: messages framed as
+    ``multiprocessing``'s Connection frames them (a 4-byte big-endian length, or -1 and an
+    8-byte one, then a pickle), each request answered in order. The loop talks to the engine
+    processes itself: a thread between them cost the server about 0.3 ms per stream-second in
+    wake-ups (docs/performance.md, Load)."""
+
+    def __init__(self):
+        self.transport: asyncio.Transport | None = None
+        self.lost: BaseException | None = None
+        self._buf = bytearray()
+        self._waiting: deque[asyncio.Future] = deque()
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def data_received(self, data: bytes) -> None:
+        buf = self._buf
+        buf += data
+        while len(buf) >= 4:
+            n, head = int.from_bytes(buf[:4], "big", signed=True), 4
+            if n == -1:
+                if len(buf) < 12:
+                    return
+                n, head = int.from_bytes(buf[4:12], "big"), 12
+            if len(buf) < head + n:
+                return
+            payload = bytes(buf[head:head + n])
+            del buf[:head + n]
+            fut = self._waiting.popleft() if self._waiting else None
+            if fut is not None and not fut.done():
+                try:
+                    fut.set_result(pickle.loads(payload))
+                except Exception as e:   # an answer that does not unpickle
+                    fut.set_exception(e)
+
+    def connection_lost(self, exc) -> None:
+        self.lost = exc or EOFError("the engine process closed its socket")
+        while self._waiting:
+            fut = self._waiting.popleft()
+            if not fut.done():
+                fut.set_exception(self.lost)
+
+    def request(self, msg, answer: bool = True) -> asyncio.Future | None:
+        """Send ``msg``; a future of the process's answer (None with ``answer=False``)."""
+        fut = asyncio.get_running_loop().create_future() if answer else None
+        if self.lost is not None or self.transport is None or self.transport.is_closing():
+            if fut is not None:
+                fut.set_exception(self.lost or EOFError("the engine process's socket is closed"))
+            return fut
+        data = pickle.dumps(msg, pickle.HIGHEST_PROTOCOL)
+        head = len(data).to_bytes(4, "big", signed=True) if len(data) < 2 ** 31 - 1 \
+            else (-1).to_bytes(4, "big", signed=True) + len(data).to_bytes(8, "big")
+        self.transport.write(head + data)
+        if fut is not None:
+            self._waiting.append(fut)
+        return fut
+
+
+_LINK_ERRORS = (EOFError, OSError)   # a link's failures: the process on the other end is gone
+
+
 class _Child:
-    """One engine process and its end of the pipe; restarted when found dead."""
+    """One engine process and the loop's link to it; restarted when found dead."""
 
     def __init__(self):
         self.proc = None
-        self.conn = None
+        self.link: _Link | None = None
         self.streams: set[int] = set()   # ids of the streams it holds
         self.generation = 0              # how many times it has been started
         self.lost: RuntimeError | None = None   # what the streams of earlier starts learn
 
     @property
     def alive(self) -> bool:
-        return self.proc is not None and self.proc.is_alive()
+        return self.proc is not None and self.proc.is_alive() and self.link is not None and self.link.lost is None
 
-    def ensure(self) -> None:
-        if self.alive:
-            return
-        if self.generation and self.proc is not None:   # found dead, not yet reported (died() was not called)
-            self.died(f"exit code {self.proc.exitcode}")
+    def _spawn(self) -> int:
+        """Start the process (in a thread: an interpreter takes tens of ms to start); the
+        parent's end of its socket, as a file descriptor."""
         import multiprocessing as mp
         ctx = mp.get_context("spawn")  # never fork a process that runs an event loop and threads
         parent, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child_main, args=(child,), name="live2d-engine", daemon=True)
-        self.proc.start()
+        proc = ctx.Process(target=_child_main, args=(child,), name="live2d-engine", daemon=True)
+        proc.start()
         child.close()
-        self.conn = parent
+        fd = os.dup(parent.fileno())
+        parent.close()
+        self.proc = proc
+        return fd
+
+    async def ensure(self) -> None:
+        if self.alive:
+            return
+        if self.generation and self.proc is not None:   # found dead, not yet reported (died() was not called)
+            self.died("its socket closed" if self.proc.is_alive() else f"exit code {self.proc.exitcode}")
+        loop = asyncio.get_running_loop()
+        fd = await loop.run_in_executor(None, self._spawn)
+        _, self.link = await loop.create_connection(_Link, sock=socket.socket(fileno=fd))
         self.streams.clear()             # a new process holds none of the old one's streams
         self.generation += 1
 
     def died(self, e) -> RuntimeError:
-        """The process is gone (``e``: how it was found so): its streams are lost."""
+        """The process is gone, or its socket is (``e``: how it was found so): its streams are
+        lost, and a process still running without its socket is stopped."""
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.kill()
         self.proc = None
+        if self.link is not None and self.link.transport is not None:
+            self.link.transport.close()
+        self.link = None
         self.lost = RuntimeError(f"the engine process died ({e}); its streams are lost")
         return self.lost
 
-    def close(self) -> None:
-        if self.proc is not None and self.proc.is_alive():
-            try:
-                self.conn.send(("stop",))
-            except Exception:
-                pass
-            self.proc.join(5)
-            if self.proc.is_alive():
-                self.proc.kill()
-        self.proc = None
+    async def close(self) -> None:
+        proc = self.proc
+        if proc is not None and proc.is_alive():
+            if self.link is not None:
+                self.link.request(("stop",), answer=False)
+            await asyncio.get_running_loop().run_in_executor(None, proc.join, 5)
+            if proc.is_alive():
+                proc.kill()
+        if self.link is not None and self.link.transport is not None:
+            self.link.transport.close()
+        self.proc, self.link = None, None
 
 
 class ProcessBackend:
     """Rounds in ``processes`` child processes, each holding a share of the streams. A round
     sends every child its streams' audio before waiting for any, so the children run side by
-    side on their own cores. Called only from the worker thread (one request at a time); a dead
-    child is restarted and the streams it held fail, saying so."""
+    side on their own cores. Runs on the event loop (one request at a time: the worker's task);
+    a dead child is restarted and the streams it held fail, saying so."""
 
     name = "process"
+    on_loop = True
     # A new stream goes to the first child holding fewer than this many, else to the one holding
     # fewest: a round costs each child it wakes about a millisecond whatever its size (a child
     # woken from sleep starts cold), so light loads share one child's rounds, and heavy loads
@@ -294,90 +377,76 @@ class ProcessBackend:
         self.fill_streams = self.FILL_STREAMS if fill_streams is None else fill_streams
         self._ids = itertools.count(1)
         self._children = [_Child() for _ in range(processes)]
-        self._lock = threading.Lock()
         self.batched = _batched_push() is not None
 
     @property
     def processes(self) -> int:
         return len(self._children)
 
-    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
-                   child: int | None = None) -> RemoteStream:
+    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
+                         child: int | None = None) -> RemoteStream:
         """``child``: the engine process to hold it (None: chosen by FILL_STREAMS)."""
         sid = next(self._ids)
-        with self._lock:
-            k = child if child is not None else self._place()
-            holder = self._children[k]
-            holder.ensure()
-            try:
-                holder.conn.send(("new", sid, sample_rate, fps, mouth_set, model))
-                lookahead, exc = holder.conn.recv()
-            except (EOFError, OSError, BrokenPipeError) as e:
-                raise holder.died(e) from None
-            if exc is not None:
-                raise exc
-            holder.streams.add(sid)
+        k = child if child is not None else self._place()
+        holder = self._children[k]
+        await holder.ensure()
+        try:
+            lookahead, exc = await holder.link.request(("new", sid, sample_rate, fps, mouth_set, model))
+        except _LINK_ERRORS as e:
+            raise holder.died(e) from None
+        if exc is not None:
+            raise exc
+        holder.streams.add(sid)
         return RemoteStream(sid, sample_rate, lookahead, k, holder.generation)
 
     def forget(self, drops) -> None:
         """Stop counting these streams as held, before the round that places this round's new
         streams (the drops themselves reach the children with that round)."""
-        with self._lock:
-            for s in drops:
-                child = self._children[s.child]
-                if s.generation == child.generation:
-                    child.streams.discard(s.id)
+        for s in drops:
+            child = self._children[s.child]
+            if s.generation == child.generation:
+                child.streams.discard(s.id)
 
     def _place(self) -> int:
         held = [len(c.streams) for c in self._children]
         return next((k for k, n in enumerate(held) if n < self.fill_streams),
                     min(range(len(held)), key=held.__getitem__))
 
-    def round(self, work, drops) -> list:
-        with self._lock:
-            for child in self._children:
-                if child.generation and not child.alive:   # died since the last round
-                    child.ensure()
-            out: list = [None] * len(work)
-            parts: dict[int, tuple[list, list, list]] = {}   # child -> (work index, items, drops)
-            for i, (s, x, f) in enumerate(work):
-                child = self._children[s.child]
-                if s.generation != child.generation:          # held by a start that died
-                    out[i] = (None, child.lost)
-                    continue
-                part = parts.setdefault(s.child, ([], [], []))
-                part[0].append(i)
-                part[1].append((s.id, x, f))
-            for s in drops:      # no longer counted: the worker called forget first
-                if s.generation == self._children[s.child].generation:
-                    parts.setdefault(s.child, ([], [], []))[2].append(s.id)
-            sent = []
-            for k, (idx, items, dropped) in parts.items():
-                child = self._children[k]
-                try:
-                    child.conn.send(("round", items, dropped))
-                    sent.append((k, idx, items))
-                except (EOFError, OSError, BrokenPipeError) as e:
-                    err = child.died(e)
-                    for i in idx:
-                        out[i] = (None, err)
-            for k, idx, items in sent:
-                child = self._children[k]
-                try:
-                    got = child.conn.recv()
-                except (EOFError, OSError, BrokenPipeError) as e:
-                    err = child.died(e)
-                    got = [(None, err)] * len(idx)
-                for i, (sid, _, flush), r in zip(idx, items, got):
-                    out[i] = r
-                    if flush or r[1] is not None:
-                        child.streams.discard(sid)
-            return out
+    async def round(self, work, drops) -> list:
+        for child in self._children:
+            if child.generation and not child.alive:   # died since the last round
+                await child.ensure()
+        out: list = [None] * len(work)
+        parts: dict[int, tuple[list, list, list]] = {}   # child -> (work index, items, drops)
+        for i, (s, x, f) in enumerate(work):
+            child = self._children[s.child]
+            if s.generation != child.generation:          # held by a start that died
+                out[i] = (None, child.lost)
+                continue
+            part = parts.setdefault(s.child, ([], [], []))
+            part[0].append(i)
+            part[1].append((s.id, x, f))
+        for s in drops:      # no longer counted: the worker called forget first
+            if s.generation == self._children[s.child].generation:
+                parts.setdefault(s.child, ([], [], []))[2].append(s.id)
+        # Every child gets its round before any answer is awaited.
+        sent = [(self._children[k], idx, items, self._children[k].link.request(("round", items, dropped)))
+                for k, (idx, items, dropped) in parts.items()]
+        for child, idx, items, answer in sent:
+            try:
+                got = await answer
+            except _LINK_ERRORS as e:
+                err = child.died(e)
+                got = [(None, err)] * len(idx)
+            for i, (sid, _, flush), r in zip(idx, items, got):
+                out[i] = r
+                if flush or r[1] is not None:
+                    child.streams.discard(sid)
+        return out
 
-    def close(self) -> None:
-        with self._lock:
-            for child in self._children:
-                child.close()
+    async def close(self) -> None:
+        for child in self._children:
+            await child.close()
 
 
 class StreamJob:
@@ -515,7 +584,10 @@ class EngineWorker:
         for _, fut in self._calls:
             if not fut.done():
                 fut.set_exception(RuntimeError("engine worker closed"))
-        await asyncio.get_running_loop().run_in_executor(self._executor, self.backend.close)
+        if self.backend.on_loop:
+            await self.backend.close()
+        else:
+            await asyncio.get_running_loop().run_in_executor(self._executor, self.backend.close)
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     # --- the API the drivers use ---------------------------------------------------------------
@@ -584,6 +656,20 @@ class EngineWorker:
             return call_results, []
         return call_results, self.backend.round(work, drops)
 
+    async def _loop_round(self, calls, work, drops):
+        """_thread_round for a backend that runs on the event loop (the engine processes)."""
+        if drops:
+            self.backend.forget(drops)
+        call_results = []
+        for args, _ in calls:
+            try:
+                call_results.append((await self.backend.new_stream(*args), None))
+            except Exception as e:
+                call_results.append((None, e))
+        if not work and not drops:
+            return call_results, []
+        return call_results, await self.backend.round(work, drops)
+
     async def _run(self) -> None:
         assert self._wake is not None and self._loop is not None
         while True:
@@ -614,8 +700,12 @@ class EngineWorker:
             t0 = time.perf_counter()
             self._clock.started(t0, len(work))
             try:
-                call_results, results = await self._loop.run_in_executor(
-                    self._executor, self._thread_round, calls, [(j.stream, x, f) for j, x, f in work], drops)
+                items = [(j.stream, x, f) for j, x, f in work]
+                if self.backend.on_loop:
+                    call_results, results = await self._loop_round(calls, items, drops)
+                else:
+                    call_results, results = await self._loop.run_in_executor(
+                        self._executor, self._thread_round, calls, items, drops)
             except Exception as e:  # the round itself failed: everyone in it learns why
                 call_results = [(None, e)] * len(calls)
                 results = [(None, e)] * len(work)

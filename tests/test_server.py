@@ -866,3 +866,43 @@ def test_a_message_at_the_rounds_edge_waits_for_the_next_round():
     assert samples_in(job_with([now - 0.041, now - 0.021, now - 2 * HOLD_S]).take(now, 640)) == 960
     assert samples_in(job_with([now - 0.041, now - 0.021, now - 0.001]).take(now, 0)) == 960   # a flush
     assert samples_in(job_with([now - 0.021, now - 0.001]).take(now, 640)) == 640
+
+
+def test_the_loops_link_to_an_engine_process_reads_its_answers_in_order_however_they_arrive():
+    """Answers framed as multiprocessing frames them, arriving a byte at a time or two in one
+    read, resolve the requests in order; a closed socket fails what is still waiting."""
+    import pickle
+    from multiprocessing.connection import Connection
+
+    from server.engine import _Link
+
+    class Transport:
+        def __init__(self):
+            self.sent = b""
+
+        def write(self, data):
+            self.sent += data
+
+        def is_closing(self):
+            return False
+
+    async def go():
+        link = _Link()
+        link.connection_made(Transport())
+        first, second, third = link.request(("new", 1)), link.request(("round", [], [])), link.request(("x",))
+        # What the engine process reads: the same frames its Connection.recv() takes.
+        a, b = __import__("socket").socketpair()
+        a.sendall(link.transport.sent)
+        got = [Connection(os.dup(b.fileno())).recv() for _ in range(3)]
+        assert got == [("new", 1), ("round", [], []), ("x",)]
+        frames = b"".join(len(p).to_bytes(4, "big", signed=True) + p
+                          for p in (pickle.dumps((72.5, None)), pickle.dumps([(None, None)] * 3)))
+        for i in range(len(frames)):
+            link.data_received(frames[i:i + 1])
+        assert await first == (72.5, None) and await second == [(None, None)] * 3 and not third.done()
+        link.connection_lost(None)
+        with pytest.raises(EOFError):
+            await third
+        a.close()
+        b.close()
+    asyncio.run(go())
