@@ -156,31 +156,33 @@ def run_round(work: list[tuple[Any, np.ndarray | bytes | None, bool]], batched=N
 
 
 class ThreadBackend:
-    """Rounds on the worker thread, streams are engine objects in this process."""
+    """Rounds on a worker thread, streams are engine objects in this process."""
 
     name = "thread"
-    on_loop = False   # its rounds run on the worker thread
     processes = 0   # engine processes: none, the rounds run in the server's own
 
     def __init__(self):
         self._batched = _batched_push()
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-engine")
 
     @property
     def batched(self) -> bool:
         return self._batched is not None
 
-    def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
-                   child: int | None = None):
-        return new_stream(sample_rate, fps, mouth_set, model)
+    async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
+                         child: int | None = None):
+        # On the worker thread: a stream's first model loads its ONNX file.
+        return await asyncio.get_running_loop().run_in_executor(
+            self._executor, new_stream, sample_rate, fps, mouth_set, model)
 
     def forget(self, drops) -> None:
         """Nothing to count: this backend places no streams."""
 
-    def round(self, work, drops) -> list:
-        return run_round(work, self._batched)
+    async def round(self, work, drops) -> list:
+        return await asyncio.get_running_loop().run_in_executor(self._executor, run_round, work, self._batched)
 
-    def close(self) -> None:
-        pass
+    async def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
 
 
 @dataclass(frozen=True)
@@ -235,8 +237,8 @@ class _Link(asyncio.Protocol):
     """The event loop's end of an engine process's socket: messages framed as
     ``multiprocessing``'s Connection frames them (a 4-byte big-endian length, or -1 and an
     8-byte one, then a pickle), each request answered in order. The loop talks to the engine
-    processes itself: a thread between them cost the server about 0.3 ms per stream-second in
-    wake-ups (docs/performance.md, Load)."""
+    processes itself: a thread waiting on their pipes between them took 0.34 ms of the
+    server's CPU per stream-second at 40 streams (docs/performance.md, Load)."""
 
     def __init__(self):
         self.transport: asyncio.Transport | None = None
@@ -338,9 +340,7 @@ class _Child:
         if self.proc is not None and self.proc.is_alive():
             self.proc.kill()
         self.proc = None
-        if self.link is not None and self.link.transport is not None:
-            self.link.transport.close()
-        self.link = None
+        self._drop_link()
         self.lost = RuntimeError(f"the engine process died ({e}); its streams are lost")
         return self.lost
 
@@ -352,9 +352,13 @@ class _Child:
             await asyncio.get_running_loop().run_in_executor(None, proc.join, 5)
             if proc.is_alive():
                 proc.kill()
+        self.proc = None
+        self._drop_link()
+
+    def _drop_link(self) -> None:
         if self.link is not None and self.link.transport is not None:
             self.link.transport.close()
-        self.proc, self.link = None, None
+        self.link = None
 
 
 class ProcessBackend:
@@ -364,7 +368,6 @@ class ProcessBackend:
     a dead child is restarted and the streams it held fail, saying so."""
 
     name = "process"
-    on_loop = True
     # A new stream goes to the first child holding fewer than this many, else to the one holding
     # fewest: a round costs each child it wakes about a millisecond whatever its size (a child
     # woken from sleep starts cold), so light loads share one child's rounds, and heavy loads
@@ -449,6 +452,12 @@ class ProcessBackend:
             await child.close()
 
 
+# How recent a stream's newest message must be to wait for the next round (StreamJob.take): the
+# messages' jitter at a round's edge; a wider margin holds streams that never alternate, each
+# then a round behind for good (docs/performance.md, Load).
+HOLD_S = 0.002
+
+
 class StreamJob:
     """One stream's place in the worker: its engine stream, audio waiting for a round, and
     where its frames go (``on_frames`` runs on the event loop, in order)."""
@@ -493,12 +502,6 @@ class StreamJob:
         if len(out) == 1:
             return out[0]
         return b"".join(out) if type(out[0]) is bytes else np.concatenate(out)
-
-
-# How recent a stream's newest message must be to wait for the next round (StreamJob.take): the
-# messages' jitter at a round's edge; a wider margin holds streams that never alternate, each
-# then a round behind for good (docs/performance.md, Load).
-HOLD_S = 0.002
 
 
 class RoundClock:
@@ -549,7 +552,6 @@ class EngineWorker:
         if backend not in BACKENDS:
             raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
         self.backend = ProcessBackend(processes, fill_streams) if backend == "process" else ThreadBackend()
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-engine")
         self._jobs: set[StreamJob] = set()      # jobs with audio or a flush waiting
         self._calls: list[tuple[tuple, asyncio.Future]] = []
         self._drops: list[Any] = []             # streams to forget in the next round
@@ -584,11 +586,7 @@ class EngineWorker:
         for _, fut in self._calls:
             if not fut.done():
                 fut.set_exception(RuntimeError("engine worker closed"))
-        if self.backend.on_loop:
-            await self.backend.close()
-        else:
-            await asyncio.get_running_loop().run_in_executor(self._executor, self.backend.close)
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        await self.backend.close()
 
     # --- the API the drivers use ---------------------------------------------------------------
     async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
@@ -643,23 +641,10 @@ class EngineWorker:
         job.drained.set()
 
     # --- rounds ---------------------------------------------------------------------------------
-    def _thread_round(self, calls, work, drops):
+    async def _backend_round(self, calls, work, drops):
+        """The new streams asked for, then the round: [(stream or None, error)], [results]."""
         if drops:
             self.backend.forget(drops)     # before placing this round's new streams
-        call_results = []
-        for args, _ in calls:
-            try:
-                call_results.append((self.backend.new_stream(*args), None))
-            except Exception as e:
-                call_results.append((None, e))
-        if not work and not drops:
-            return call_results, []
-        return call_results, self.backend.round(work, drops)
-
-    async def _loop_round(self, calls, work, drops):
-        """_thread_round for a backend that runs on the event loop (the engine processes)."""
-        if drops:
-            self.backend.forget(drops)
         call_results = []
         for args, _ in calls:
             try:
@@ -700,12 +685,7 @@ class EngineWorker:
             t0 = time.perf_counter()
             self._clock.started(t0, len(work))
             try:
-                items = [(j.stream, x, f) for j, x, f in work]
-                if self.backend.on_loop:
-                    call_results, results = await self._loop_round(calls, items, drops)
-                else:
-                    call_results, results = await self._loop.run_in_executor(
-                        self._executor, self._thread_round, calls, items, drops)
+                call_results, results = await self._backend_round(calls, [(j.stream, x, f) for j, x, f in work], drops)
             except Exception as e:  # the round itself failed: everyone in it learns why
                 call_results = [(None, e)] * len(calls)
                 results = [(None, e)] * len(work)

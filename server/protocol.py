@@ -284,15 +284,25 @@ class PcmDecoder:
     def pending_bytes(self) -> int:
         return len(self._carry)
 
-    def feed(self, data: bytes) -> np.ndarray:
-        step = self.hello.bytes_per_frame
+    def _whole_frames(self, data: bytes) -> bytes:
+        """The message's whole sample frames, after the partial one carried from the last; a
+        partial one at its end is carried to the next."""
         if self._carry:
             data = self._carry + data
-        usable = len(data) - len(data) % step
-        self._carry = bytes(data[usable:])
-        if not usable:
+        elif type(data) is not bytes:
+            data = bytes(data)
+        usable = len(data) - len(data) % self.hello.bytes_per_frame
+        if usable == len(data):
+            self._carry = b""
+            return data
+        self._carry = data[usable:]
+        return data[:usable]
+
+    def feed(self, data: bytes) -> np.ndarray:
+        data = self._whole_frames(data)
+        if not data:
             return np.zeros(0, np.float32)
-        raw = np.frombuffer(data, dtype=self._dtype, count=usable // self._dtype.itemsize)
+        raw = np.frombuffer(data, dtype=self._dtype)
         if self.hello.format == "pcm16":
             x = raw.astype(np.float32) * PCM16_SCALE
         else:
@@ -311,17 +321,9 @@ class PcmDecoder:
         once) instead of on the event loop, message by message."""
         if self.hello.format != "pcm16" or self.hello.channels != 1:
             return self.feed(data)
-        if self._carry:
-            data = self._carry + data
-        elif type(data) is not bytes:
-            data = bytes(data)
-        usable = len(data) & ~1
-        self.samples += usable >> 1
-        if usable == len(data):
-            self._carry = b""
-            return data
-        self._carry = data[usable:]
-        return data[:usable]
+        data = self._whole_frames(data)
+        self.samples += len(data) >> 1
+        return data
 
 
 class RateGovernor:

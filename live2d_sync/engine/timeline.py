@@ -135,10 +135,10 @@ class VoiceLevel:
 
     def _rebuild_queues(self) -> None:
         """The queues pushing the history hop by hop would leave, from array passes (a stream
-        of a server's round that leaves the array way for a push: 20 µs where 300 pushes took
-        200). A hop stays in the max queue when no later hop is >= it (that one pops it), in
-        the min queue when none is <=; the NaN before a stream's first hops never enters, and
-        no hop of the history has left the window."""
+        of a server's round leaves the array way for a push now and then). A hop stays in the
+        max queue when no later hop is >= it (that one pops it), in the min queue when none is
+        <=; the NaN before a stream's first hops never enters, and no hop of the history has
+        left the window."""
         hist = self._history()
         first = self._seen - len(hist)
         later_hi, later_lo = np.full(len(hist), np.nan), np.full(len(hist), np.nan)
