@@ -291,7 +291,7 @@ async def _websocket_errors(ws: web.WebSocketResponse, what: str, count_in: "Ser
 async def handle_stream(request: web.Request) -> web.WebSocketResponse:
     srv = request.app[SERVER]
     ws = await _prepare(request)
-    publisher = _Publisher(srv, ws)
+    publisher = _Publisher(srv, ws, request.transport.get_extra_info("socket") if request.transport else None)
     async with _websocket_errors(ws, "stream", srv):
         with _Connection(srv):
             room = srv.hub.join_publisher(request.query.get("room"), publisher)
@@ -316,9 +316,10 @@ class _Publisher:
     # sender is slowed to the engine's pace instead of filling memory).
     MAX_QUEUED_MS = 2000.0
 
-    def __init__(self, srv: Server, ws: web.WebSocketResponse):
+    def __init__(self, srv: Server, ws: web.WebSocketResponse, sock=None):
         self.srv = srv
         self.ws = ws
+        self.sock = sock   # the connection's socket, read once per round once audio flows
         self.room = None
         self.stream = None
         self.job = None
@@ -416,6 +417,9 @@ class _Publisher:
         self.governor = RateGovernor(hello.sample_rate, limits.max_speed, limits.burst_ms, time.monotonic())
         self.frames = 0
         self.srv.counters["streams"] += 1
+        defer = getattr(asyncio.get_running_loop(), "defer_reads", None)
+        if defer is not None and self.sock is not None:
+            defer(self.sock)   # its audio is read when the engine's next round is due (server/eventloop.py)
         ready = ready_message(hello, stream.lookahead_ms, MOUTH_SETS[hello.mouth_set], self.room.name)
         self.room.ready = ready
         self._emit(ready)

@@ -230,7 +230,9 @@ def run_loop(coro, which: str = "asyncio"):
                 raise SystemExit("live2d-sync serve: --loop uvloop needs the uvloop package (pip install uvloop)")
         else:
             return uvloop.run(coro)
-    return asyncio.run(coro)
+    from .eventloop import RoundLoop
+    with asyncio.Runner(loop_factory=RoundLoop) as runner:
+        return runner.run(coro)
 
 
 def _default_character_name(s) -> str:

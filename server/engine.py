@@ -456,6 +456,14 @@ class ProcessBackend:
 # messages' jitter at a round's edge; a wider margin holds streams that never alternate, each
 # then a round behind for good (docs/performance.md, Load).
 HOLD_S = 0.002
+# Publishers' sockets, when read once per round, are read this long before the round is due, so
+# their audio is in before the round's timer wakes the worker.
+READ_LEAD_S = 0.001
+# Rounds of more streams read their audio as it comes: a batch's reading delays its round by
+# about 40 µs a stream, and a busy loop already reads several sockets per wake-up.
+BATCHED_READS_MAX_STREAMS = 64
+# Reads in a row that each brought a round's audio, after which a stream a block behind catches up.
+CATCH_UP_ROUNDS = 8
 
 
 class StreamJob:
@@ -474,18 +482,31 @@ class StreamJob:
         self.drained = asyncio.Event()
         self.drained.set()
         self.fed_s: deque[float] = deque()  # when each waiting block arrived (perf_counter), block by block
+        self.steady_reads = 0               # batched reads in a row that brought a round's audio
 
-    def take(self, now: float = 0.0, round_samples: int = 0) -> np.ndarray | bytes | None:
+    def take(self, now: float = 0.0, round_samples: int = 0, read_s: float = 0.0) -> np.ndarray | bytes | None:
         """Up to max_round_samples of waiting audio, as one block (None if there is none).
 
         With ``round_samples`` (a round period's audio): the newest block, if it came less than
         HOLD_S before ``now`` and the others hold at least that much, waits for the next round.
         A stream whose messages arrive just at the round's edge would otherwise push one and
         three of them by turns, each such push one the engine's array stages take alone; held,
-        it pushes two every round, as a stream whose messages come just after the edge does."""
+        it pushes two every round, as a stream whose messages come just after the edge does.
+
+        ``read_s``: the blocks were read in batches, the last one when the round was due, this
+        long after the one before (the round period; 0: each block as it came). Every block is
+        then just read, so the newest waits whenever the rest holds a round's audio, unless the
+        stream has brought exactly a round's audio to each of its last CATCH_UP_ROUNDS reads:
+        then it is on time again and pushes all it has, not a block behind for good."""
         if not self.pending:
             return None
-        held = 1 if (round_samples and len(self.pending) > 1 and self.fed_s[-1] > now - HOLD_S
+        if read_s:
+            new = sum(samples_in(x) for x, t in zip(self.pending, self.fed_s) if t > now - 0.5 * read_s)
+            self.steady_reads = self.steady_reads + 1 if new == round_samples else 0
+            recent = self.steady_reads < CATCH_UP_ROUNDS
+        else:
+            recent = self.fed_s[-1] > now - HOLD_S
+        held = 1 if (round_samples and len(self.pending) > 1 and recent
                      and self.pending_samples - samples_in(self.pending[-1]) >= round_samples) else 0
         out, n = [], 0
         while len(self.pending) > held and n < self.max_round_samples:
@@ -558,8 +579,11 @@ class EngineWorker:
         self._wake: asyncio.Event | None = None
         self._task: asyncio.Task | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._defer_reads_until: Callable[[float | None], None] | None = None
+        self._reads_batched = False             # this round's audio was read in one batch, just before it
         # For /v1/stats and the benchmarks.
         self.rounds = 0
+        self.rounds_read_batched = 0            # rounds whose audio was read in one batch (RoundLoop)
         self.pushes = 0
         self.busy_s = 0.0
         self.round_ms: deque[float] = deque(maxlen=history)
@@ -571,6 +595,9 @@ class EngineWorker:
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
         self._task = self._loop.create_task(self._run(), name="engine-worker")
+        # On a RoundLoop (server/eventloop.py) publishers' sockets are read when the next round
+        # is due, so every block a round takes has just arrived.
+        self._defer_reads_until = getattr(self._loop, "defer_reads_until", None)
 
     async def close(self) -> None:
         if self._task is not None:
@@ -670,7 +697,8 @@ class EngineWorker:
             period = self._clock.period
             for job in list(self._jobs):
                 first_fed = job.fed_s[0] if job.fed_s else now
-                x = job.take(now, 0 if job.flush_future is not None else int(period * job.stream.sample_rate))
+                x = job.take(now, 0 if job.flush_future is not None else int(period * job.stream.sample_rate),
+                             period if self._reads_batched else 0.0)
                 flush = job.flush_future is not None and not job.pending
                 if x is None and not flush:
                     self._jobs.discard(job)
@@ -683,7 +711,15 @@ class EngineWorker:
             if not work and not calls and not drops:
                 continue
             t0 = time.perf_counter()
+            self.rounds_read_batched += bool(work) and self._reads_batched
             self._clock.started(t0, len(work))
+            if self._defer_reads_until is not None:
+                # Full-period rounds of up to BATCHED_READS_MAX_STREAMS: the publishers' audio is
+                # read just before the next round.
+                due = self._clock.due()
+                self._reads_batched = (due is not None and self._clock.period >= self.round_period_s
+                                       and len(work) <= BATCHED_READS_MAX_STREAMS)
+                self._defer_reads_until(due - READ_LEAD_S if self._reads_batched else None)
             try:
                 call_results, results = await self._backend_round(calls, [(j.stream, x, f) for j, x, f in work], drops)
             except Exception as e:  # the round itself failed: everyone in it learns why
@@ -729,7 +765,7 @@ class EngineWorker:
             "backend": self.backend.name, "batched": bool(self.backend.batched),
             "round_period_ms": round(1000 * self.round_period_s, 3),
             "processes": self.backend.processes,
-            "rounds": self.rounds, "pushes": self.pushes, "busy_s": round(self.busy_s, 3),
+            "rounds": self.rounds, "rounds_read_batched": self.rounds_read_batched, "pushes": self.pushes, "busy_s": round(self.busy_s, 3),
             "streams_waiting": len(self._jobs),
             "round_ms_p50": pct(self.round_ms, 50), "round_ms_p95": pct(self.round_ms, 95),
             "round_ms_p99": pct(self.round_ms, 99),

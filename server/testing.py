@@ -11,6 +11,7 @@ from concurrent.futures import Future
 from typing import Any, Callable
 
 from .app import SERVER, RunningServer, Server, ServerConfig, start_server
+from .eventloop import RoundLoop
 
 
 def http(srv_or_url, path: str, data: bytes | None = None, headers: dict | None = None,
@@ -47,7 +48,7 @@ class ServerThread:
         started: Future = Future()
 
         def main() -> None:
-            loop = asyncio.new_event_loop()
+            loop = RoundLoop()   # the loop `serve` runs on (server/eventloop.py)
             self.loop = loop
             asyncio.set_event_loop(loop)
             try:

@@ -868,6 +868,63 @@ def test_a_message_at_the_rounds_edge_waits_for_the_next_round():
     assert samples_in(job_with([now - 0.021, now - 0.001]).take(now, 640)) == 640
 
 
+def test_a_stream_read_in_batches_holds_one_block_until_it_is_on_time_again():
+    """Read once per round (RoundLoop), every block is just read: a stream that brought a round
+    and a block keeps the block for the next round, and stays a block behind while its reads
+    vary (a stream at the round's edge); after CATCH_UP_ROUNDS reads of exactly a round's
+    audio it pushes everything it has, once, and is on time again."""
+    from server.engine import CATCH_UP_ROUNDS, StreamJob, samples_in
+    block = np.zeros(320, "<i2").tobytes()
+    job = StreamJob(None, lambda frames: None, max_round_samples=4000)
+    now, period = 100.0, 0.040
+
+    def read(n):
+        for _ in range(n):
+            job.pending.append(block)
+            job.fed_s.append(now - 0.0005)
+            job.pending_samples += 320
+
+    read(2)
+    assert samples_in(job.take(now, 640, period)) == 640 and not job.pending   # on time: all of it
+    now += period
+    read(3)
+    assert samples_in(job.take(now, 640, period)) == 640 and job.pending_samples == 320
+    now += period
+    read(1)                                           # the edge's other side: still two to push
+    assert samples_in(job.take(now, 640, period)) == 640 and not job.pending
+    now += period
+    read(3)
+    pushes = [samples_in(job.take(now, 640, period))]
+    for _ in range(CATCH_UP_ROUNDS):
+        now += period
+        read(2)
+        pushes.append(samples_in(job.take(now, 640, period)))
+    assert pushes == [640] * CATCH_UP_ROUNDS + [960] and not job.pending
+    now += period
+    read(2)
+    assert samples_in(job.take(now, 640, period)) == 640 and not job.pending
+
+
+def test_many_streams_read_once_per_round_get_their_export_frames(srv):
+    """With enough streams for full-period rounds the server reads the publishers' audio once
+    per round (the rounds say so in /v1/stats), and every stream still gets exactly its export
+    frames."""
+    rate, chunks = pcm16_chunks(CLIP)
+    rate2, chunks2 = pcm16_chunks(CLIP2)
+    n = 20
+
+    async def go():
+        return await asyncio.gather(*(publish(f"{srv.ws_url}/v1/stream?room=batched{i}",
+                                              {"type": "hello", "sample_rate": rate if i % 2 else rate2},
+                                              chunks if i % 2 else chunks2, paced_s=0.02) for i in range(n)))
+    before = json.loads(http(srv, "/v1/stats")[2])["engine"]["rounds_read_batched"]
+    results = run(go(), timeout_s=180)
+    want = {True: expected_frames(), False: expected_frames(CLIP2)}
+    for i, (_, events) in enumerate(results):
+        assert [as_export_entry(e) for e in visemes(events)] == want[bool(i % 2)]
+    assert json.loads(http(srv, "/v1/stats")[2])["engine"]["rounds_read_batched"] > before + 20
+
+
 def test_the_loops_link_to_an_engine_process_reads_its_answers_in_order_however_they_arrive():
     """Answers framed as multiprocessing frames them, arriving a byte at a time or two in one
     read, resolve the requests in order; a closed socket fails what is still waiting."""
