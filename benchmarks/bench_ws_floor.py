@@ -16,8 +16,10 @@ child. Servers:
 - ``asyncio``: a bare asyncio Protocol that answers the upgrade and discards the bytes (the event
   loop's own cost per message, under any websocket library).
 
-Each on asyncio's event loop and on uvloop (when installed). Prints server CPU ms per
-stream-second (user + system over the run, divided by N x seconds).
+Each on asyncio's event loop, on ``serve``'s (``RoundLoop``, each websocket's socket read once
+per 40 ms round as serve reads its publishers', ``server/eventloop.py``) and on uvloop (when
+installed). Prints server CPU ms per stream-second (user + system over the run, divided by N x
+seconds).
 """
 from __future__ import annotations
 
@@ -41,6 +43,9 @@ class _Discard(asyncio.Protocol):
 
     def connection_made(self, transport):
         self.transport, self.head, self.upgraded = transport, b"", False
+        defer = getattr(asyncio.get_running_loop(), "defer_reads", None)
+        if defer is not None:
+            defer(transport.get_extra_info("socket"))
 
     def data_received(self, data):
         if self.upgraded:
@@ -56,8 +61,23 @@ class _Discard(asyncio.Protocol):
         self.upgraded = True
 
 
+ROUND_MS = 40   # serve's round period, for the RoundLoop rows
+
+
+async def _rounds(loop) -> None:
+    """The RoundLoop's deferred sockets read once per ROUND_MS, as serve's engine worker sets it."""
+    due = time.perf_counter()
+    while True:
+        due += ROUND_MS / 1000
+        loop.defer_reads_until(due)
+        await asyncio.sleep(max(0.0, due - time.perf_counter()))
+
+
 async def _serve(kind: str, port: int) -> None:
     loop = asyncio.get_running_loop()
+    defer = getattr(loop, "defer_reads", None)
+    if defer is not None:
+        loop.create_task(_rounds(loop))
     if kind == "asyncio":
         await loop.create_server(_Discard, "127.0.0.1", port)
     else:
@@ -71,6 +91,8 @@ async def _serve(kind: str, port: int) -> None:
         async def handle(request):
             ws = web.WebSocketResponse(compress=False)
             await ws.prepare(request)
+            if defer is not None:
+                defer(request.transport.get_extra_info("socket"))
             n = 0
             while (await ws.receive()).type == WSMsgType.BINARY:
                 n += 1
@@ -142,17 +164,22 @@ def main() -> int:
         if a.loop == "uvloop":
             import uvloop
             uvloop.run(_serve(a.serve, a.port))
+        elif a.loop == "round":
+            from server.eventloop import RoundLoop
+            with asyncio.Runner(loop_factory=RoundLoop) as runner:
+                runner.run(_serve(a.serve, a.port))
         else:
             asyncio.run(_serve(a.serve, a.port))
         return 0
     try:
         import uvloop  # noqa: F401
-        loops = ["asyncio", "uvloop"]
+        loops = ["asyncio", "round", "uvloop"]
     except ImportError:
-        loops = ["asyncio"]
+        loops = ["asyncio", "round"]
     print(f"N = {a.n} websockets, one {MESSAGE_BYTES}-byte message each every {PERIOD_MS} ms for {a.seconds:g} s; "
           f"{os.cpu_count()} cores\n")
-    print("| server | " + " | ".join(f"{lp} loop: CPU ms per stream-second" for lp in loops) + " |")
+    names = {"asyncio": "asyncio loop", "round": "serve's loop (read per round)", "uvloop": "uvloop"}
+    print("| server | " + " | ".join(f"{names[lp]}: CPU ms per stream-second" for lp in loops) + " |")
     print("|---|" + "---|" * len(loops))
     for kind in ("aiohttp", "aiohttp+write", "asyncio"):
         print(f"| {kind} | " + " | ".join(f"{measure(kind, lp, a.n, a.seconds):.2f}" for lp in loops) + " |", flush=True)
