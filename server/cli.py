@@ -230,8 +230,8 @@ def run_loop(coro, which: str = "asyncio"):
                 raise SystemExit("live2d-sync serve: --loop uvloop needs the uvloop package (pip install uvloop)")
         else:
             return uvloop.run(coro)
-    from .eventloop import RoundLoop
-    with asyncio.Runner(loop_factory=RoundLoop) as runner:
+    from .eventloop import new_event_loop
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
         return runner.run(coro)
 
 

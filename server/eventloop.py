@@ -7,9 +7,10 @@ loop wakes once for all of them. :class:`RoundLoop` is asyncio's selector loop w
 one change: sockets marked with :meth:`RoundLoop.defer_reads` are not watched until the time
 given to :meth:`RoundLoop.defer_reads_until` (the engine worker's next round), while every
 other socket (watchers, the engine processes' links, HTTP, Redis, writes that wait) is
-watched as always. Audio comes no later to its round; control messages on a publisher's
-socket wait at most one round period. uvloop has no such hook, so under ``--loop uvloop``
-every socket is read as it comes.
+watched as always. Audio still makes its round, which starts the batch's reading later (about
+1 ms at 40 streams); control messages on a publisher's socket wait at most one round period. uvloop has no such hook, so under ``--loop uvloop``
+every socket is read as it comes, and so on systems without epoll (:func:`new_event_loop` then
+gives asyncio's own loop).
 """
 from __future__ import annotations
 
@@ -19,7 +20,11 @@ import selectors
 import time
 
 
-class DeferringSelector(selectors.EpollSelector):
+# epoll is Linux's; elsewhere the server runs on asyncio's default loop (new_event_loop).
+_Epoll = getattr(selectors, "EpollSelector", selectors.DefaultSelector)
+
+
+class DeferringSelector(_Epoll):
     """An epoll selector that, until :attr:`until` (a ``time.perf_counter`` time, or None),
     waits only for the file descriptors not marked deferred, then reports everything ready.
 
@@ -134,3 +139,8 @@ class RoundLoop(asyncio.SelectorEventLoop):
         """Deferred sockets are next read at ``t`` (``time.perf_counter`` seconds; None: read
         them as their data comes)."""
         self._deferring.until = t
+
+
+def new_event_loop() -> asyncio.AbstractEventLoop:
+    """The loop ``serve`` runs on: a RoundLoop where epoll exists, else asyncio's default."""
+    return RoundLoop() if hasattr(select, "epoll") else asyncio.new_event_loop()

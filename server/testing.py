@@ -11,7 +11,7 @@ from concurrent.futures import Future
 from typing import Any, Callable
 
 from .app import SERVER, RunningServer, Server, ServerConfig, start_server
-from .eventloop import RoundLoop
+from .eventloop import new_event_loop
 
 
 def http(srv_or_url, path: str, data: bytes | None = None, headers: dict | None = None,
@@ -48,7 +48,7 @@ class ServerThread:
         started: Future = Future()
 
         def main() -> None:
-            loop = RoundLoop()   # the loop `serve` runs on (server/eventloop.py)
+            loop = new_event_loop()   # the loop `serve` runs on (server/eventloop.py)
             self.loop = loop
             asyncio.set_event_loop(loop)
             try:
