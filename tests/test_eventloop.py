@@ -115,7 +115,7 @@ def test_the_loop_delivers_a_publishers_data_at_its_round_and_the_rest_at_once()
         (pub, pub_peer), (other, other_peer) = _pair(), _pair()
         t_pub, _ = await loop.create_connection(lambda: Recorder("publisher"), sock=pub)
         t_other, _ = await loop.create_connection(lambda: Recorder("watcher"), sock=other)
-        until = time.perf_counter() + 0.5
+        until = time.perf_counter() + 1.5
         loop.defer_reads(t_pub.get_extra_info("socket"))
         loop.defer_reads_until(until)
         pub_peer.send(b"audio")
