@@ -7,10 +7,10 @@ loop wakes once for all of them. :class:`RoundLoop` is asyncio's selector loop w
 one change: sockets marked with :meth:`RoundLoop.defer_reads` are not watched until the time
 given to :meth:`RoundLoop.defer_reads_until` (the engine worker's next round), while every
 other socket (watchers, the engine processes' links, HTTP, Redis, writes that wait) is
-watched as always. Audio still makes its round, which starts the batch's reading later (about
-1 ms at 40 streams); control messages on a publisher's socket wait at most one round period. uvloop has no such hook, so under ``--loop uvloop``
-every socket is read as it comes, and so on systems without epoll (:func:`new_event_loop` then
-gives asyncio's own loop).
+watched as always. Audio still makes its round, which starts later by the batch's reading
+(about 1 ms at 40 streams); control messages on a publisher's socket wait at most one round
+period. uvloop has no such hook, so under ``--loop uvloop`` every socket is read as it comes,
+and so on systems without epoll (:func:`new_event_loop` then gives asyncio's own loop).
 """
 from __future__ import annotations
 

@@ -14,6 +14,7 @@ from typing import Any, Iterable, Protocol, Sequence
 
 import numpy as np
 
+from live2d_sync.engine.audio import PCM16_TO_FLOAT
 from live2d_sync.engine.lipsync import SUPPORTED_FPS
 from live2d_sync.engine.visemes import MOUTH_SETS
 
@@ -249,9 +250,6 @@ def parse_control(text: str | bytes, limits: Limits = Limits()) -> dict[str, Any
     raise ProtocolError("bad_message", f'unknown message type {t!r} during a stream (expected binary audio or {{"type": "end"}})')
 
 
-PCM16_SCALE = np.float32(1 / 32768)
-
-
 def pcm16_samples(blocks: list[bytes]) -> list[np.ndarray]:
     """Blocks of 16-bit little-endian mono samples -> their float32 samples in [-1, 1). Blocks
     of one length are decoded as one (blocks, samples) array (an engine round's streams), with
@@ -262,7 +260,7 @@ def pcm16_samples(blocks: list[bytes]) -> list[np.ndarray]:
         by_len.setdefault(len(b), []).append(i)
     for n, idx in by_len.items():
         raw = np.frombuffer(blocks[idx[0]] if len(idx) == 1 else b"".join([blocks[i] for i in idx]), "<i2")
-        rows = (raw.astype(np.float32) * PCM16_SCALE).reshape(len(idx), n // 2)
+        rows = (raw.astype(np.float32) * PCM16_TO_FLOAT).reshape(len(idx), n // 2)
         for i, row in zip(idx, rows):
             out[i] = row
     return out
@@ -304,7 +302,7 @@ class PcmDecoder:
             return np.zeros(0, np.float32)
         raw = np.frombuffer(data, dtype=self._dtype)
         if self.hello.format == "pcm16":
-            x = raw.astype(np.float32) * PCM16_SCALE
+            x = raw.astype(np.float32) * PCM16_TO_FLOAT
         else:
             if not np.isfinite(raw).all():
                 raise ProtocolError("bad_audio", "f32 audio contains NaN or infinity")

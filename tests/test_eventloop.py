@@ -5,6 +5,8 @@ import selectors
 import socket
 import time
 
+import pytest
+
 from server.eventloop import DeferringSelector, RoundLoop
 
 
@@ -15,87 +17,74 @@ def _pair():
     return a, b
 
 
-def test_a_deferred_socket_is_reported_only_once_its_time_has_come():
+@pytest.fixture
+def sel():
+    """A DeferringSelector with ``watch(name, deferred=False)``: a registered socket and the peer
+    that writes to it, both closed with the selector at the end."""
+    selector, opened = DeferringSelector(), []
+
+    def watch(name, deferred=False):
+        sock, peer = _pair()
+        opened.extend((sock, peer))
+        selector.register(sock, selectors.EVENT_READ, name)
+        if deferred:
+            selector.defer(sock.fileno())
+        return sock, peer
+
+    selector.watch = watch
+    yield selector
+    selector.close()
+    for s in opened:
+        s.close()
+
+
+def test_a_deferred_socket_is_reported_only_once_its_time_has_come(sel):
     """Until the time given, select() reports the other sockets' data and waits no longer than
     asked; from then on the deferred socket's data is reported too, all at once."""
-    sel = DeferringSelector()
-    (pub, pub_peer), (other, other_peer) = _pair(), _pair()
-    try:
-        sel.register(pub, selectors.EVENT_READ, "publisher")
-        sel.register(other, selectors.EVENT_READ, "watcher")
-        sel.defer(pub.fileno())
-        pub_peer.send(b"audio")
-        sel.until = time.perf_counter() + 30.0
-        t = time.perf_counter()
-        assert sel.select(0.05) == []                        # only deferred data waits: nothing yet
-        assert time.perf_counter() - t < 5.0                 # the loop's own timeout still holds
-        other_peer.send(b"ping")
-        assert [k.data for k, _ in sel.select(10.0)] == ["watcher"]
-        assert [k.data for k, _ in sel.select(0)] == ["watcher"]   # a busy loop's polls: the same
-        sel.until = time.perf_counter() - 0.001              # the round is due
-        assert sorted(k.data for k, _ in sel.select(0)) == ["publisher", "watcher"]
-        sel.until = None                                     # no rounds: everything as it comes
-        assert sorted(k.data for k, _ in sel.select(0)) == ["publisher", "watcher"]
-    finally:
-        sel.close()
-        for s in (pub, pub_peer, other, other_peer):
-            s.close()
+    _, pub_peer = sel.watch("publisher", deferred=True)
+    _, other_peer = sel.watch("watcher")
+    pub_peer.send(b"audio")
+    sel.until = time.perf_counter() + 30.0
+    t = time.perf_counter()
+    assert sel.select(0.05) == []                        # only deferred data waits: nothing yet
+    assert time.perf_counter() - t < 5.0                 # the loop's own timeout still holds
+    other_peer.send(b"ping")
+    assert [k.data for k, _ in sel.select(10.0)] == ["watcher"]
+    assert [k.data for k, _ in sel.select(0)] == ["watcher"]   # a busy loop's polls: the same
+    sel.until = time.perf_counter() - 0.001              # the round is due
+    assert sorted(k.data for k, _ in sel.select(0)) == ["publisher", "watcher"]
+    sel.until = None                                     # no rounds: everything as it comes
+    assert sorted(k.data for k, _ in sel.select(0)) == ["publisher", "watcher"]
 
 
-def test_a_wait_that_reaches_the_time_reads_everything_in_the_same_call():
+def test_a_wait_that_reaches_the_time_reads_everything_in_the_same_call(sel):
     """A wait cut short by nothing but reaching ``until`` reports the deferred data in that same
     select(), before the loop runs the timers due then (the round's own timer among them)."""
-    sel = DeferringSelector()
-    pub, peer = _pair()
-    try:
-        sel.register(pub, selectors.EVENT_READ, "publisher")
-        sel.defer(pub.fileno())
-        peer.send(b"audio")
-        sel.until = time.perf_counter() + 0.02
-        assert [k.data for k, _ in sel.select(1.0)] == ["publisher"]
-    finally:
-        sel.close()
-        pub.close()
-        peer.close()
+    _, peer = sel.watch("publisher", deferred=True)
+    peer.send(b"audio")
+    sel.until = time.perf_counter() + 0.02
+    assert [k.data for k, _ in sel.select(1.0)] == ["publisher"]
 
 
-def test_writes_waiting_on_a_deferred_socket_are_reported_at_once():
+def test_writes_waiting_on_a_deferred_socket_are_reported_at_once(sel):
     """Only reads wait: a deferred socket that has output waiting is told when it can write."""
-    sel = DeferringSelector()
-    pub, peer = _pair()
-    try:
-        sel.register(pub, selectors.EVENT_READ, "publisher")
-        sel.defer(pub.fileno())
-        sel.modify(pub, selectors.EVENT_READ | selectors.EVENT_WRITE, "publisher")
-        peer.send(b"audio")
-        sel.until = time.perf_counter() + 30.0
-        ready = sel.select(1.0)
-        assert [(k.data, ev) for k, ev in ready] == [("publisher", selectors.EVENT_WRITE)]
-    finally:
-        sel.close()
-        pub.close()
-        peer.close()
+    pub, peer = sel.watch("publisher", deferred=True)
+    sel.modify(pub, selectors.EVENT_READ | selectors.EVENT_WRITE, "publisher")
+    peer.send(b"audio")
+    sel.until = time.perf_counter() + 30.0
+    ready = sel.select(1.0)
+    assert [(k.data, ev) for k, ev in ready] == [("publisher", selectors.EVENT_WRITE)]
 
 
-def test_a_closed_sockets_number_starts_undeferred_for_the_next_socket():
-    sel = DeferringSelector()
-    pub, peer = _pair()
-    fd = pub.fileno()
-    sel.register(pub, selectors.EVENT_READ, "publisher")
-    sel.defer(fd)
+def test_a_closed_sockets_number_starts_undeferred_for_the_next_socket(sel):
+    pub, peer = sel.watch("publisher", deferred=True)
     sel.unregister(pub)
     pub.close()
     peer.close()
-    new, new_peer = _pair()
-    try:
-        sel.register(new, selectors.EVENT_READ, "next")
-        new_peer.send(b"hello")
-        sel.until = time.perf_counter() + 30.0
-        assert [k.data for k, _ in sel.select(1.0)] == ["next"]
-    finally:
-        sel.close()
-        new.close()
-        new_peer.close()
+    _, new_peer = sel.watch("next")
+    new_peer.send(b"hello")
+    sel.until = time.perf_counter() + 30.0
+    assert [k.data for k, _ in sel.select(1.0)] == ["next"]
 
 
 def test_the_loop_delivers_a_publishers_data_at_its_round_and_the_rest_at_once():

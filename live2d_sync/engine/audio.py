@@ -112,9 +112,10 @@ def _release_resamplers() -> None:
     _open_resamplers.clear()
 
 
-# 16-bit PCM is read as int16 and scaled here: libsndfile converts to float sample by sample,
+# 16-bit PCM is read as int16 and scaled by this (files here, live audio in server/protocol.py):
+# libsndfile converts to float sample by sample,
 # far slower than numpy, and the value is the same either way (sample / 32768, exact in float32).
-_PCM16_TO_FLOAT = np.float32(1.0 / 32768.0)
+PCM16_TO_FLOAT = np.float32(1.0 / 32768.0)
 
 
 def to_mono(block: np.ndarray) -> np.ndarray:
@@ -288,7 +289,7 @@ def iter_file_blocks(path: str | Path, block_s: int = DECODE_BLOCK_S) -> tuple[i
                 while True:
                     if pcm16:
                         block = f.read(rate * block_s, dtype="int16").astype(np.float32)
-                        block *= _PCM16_TO_FLOAT
+                        block *= PCM16_TO_FLOAT
                     else:
                         # Integer PCM is always finite; float files can hold NaN or infinity.
                         block = f.read(rate * block_s, dtype="float32")
