@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 
 from . import __version__
-from .engine import EngineWorker
+from .engine import ON_LOOP, EngineWorker
 from .protocol import (
     CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, SUPPORTED_FPS, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
@@ -70,6 +70,9 @@ class ServerConfig:
     # from the first).
     engine_processes: int = 1
     engine_fill_streams: int | None = None
+    # With engine="process": up to this many streams run on the event loop while no engine
+    # process holds any (ProcessBackend.INLINE_STREAMS; 0: every stream in a process).
+    engine_inline_streams: int | None = None
     # redis://HOST:PORT/N: share rooms with the other replicas using the same Redis
     # (server.sharing); None: rooms are this process's own.
     redis_url: str | None = None
@@ -102,6 +105,8 @@ class ServerConfig:
             raise ValueError(f"--engine-processes {self.engine_processes} is outside 1..64")
         if self.engine_fill_streams is not None and not 1 <= self.engine_fill_streams <= 100000:
             raise ValueError(f"--engine-fill {self.engine_fill_streams} is outside 1..100000")
+        if self.engine_inline_streams is not None and not 0 <= self.engine_inline_streams <= 100000:
+            raise ValueError(f"--engine-inline {self.engine_inline_streams} is outside 0..100000")
 
 
 class Server:
@@ -112,7 +117,8 @@ class Server:
         self.limits = config.limits
         self.hub = Hub(config.limits)
         self.worker = EngineWorker(config.engine, round_period_ms=config.round_ms,
-                                   processes=config.engine_processes, fill_streams=config.engine_fill_streams)
+                                   processes=config.engine_processes, fill_streams=config.engine_fill_streams,
+                                   inline_streams=config.engine_inline_streams)
         self.render_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-render")
         self.export_executor = ThreadPoolExecutor(1, thread_name_prefix="live2d-export")
         self.export_lock = asyncio.Lock()
@@ -900,9 +906,12 @@ async def _on_startup(app: web.Application) -> None:
     if srv.config.preload:
         # Every engine process loads every model now (named models too), not on a first hello:
         # a probe stream on each.
-        n_probes = max(1, srv.worker.backend.processes)
+        # And the event loop, where the process engine runs its first streams (ON_LOOP).
+        places = list(range(max(1, srv.worker.backend.processes)))
+        if getattr(srv.worker.backend, "inline_streams", 0):
+            places.append(ON_LOOP)
         for k, path in enumerate([srv.config.model, *srv.config.models.values()]):
-            probes = [await srv.worker.new_stream(48000, 24, "canonical", path, child=c) for c in range(n_probes)]
+            probes = [await srv.worker.new_stream(48000, 24, "canonical", path, child=c) for c in places]
             if k == 0:
                 srv.lookahead_ms = float(probes[0].lookahead_ms)
             for probe in probes:

@@ -45,6 +45,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--engine-fill", type=int, default=None, metavar="N",
                    help="with --engine process: a new stream goes to the first engine process holding "
                         "fewer than N (default 48), else to the emptiest; 1 spreads streams evenly from the first")
+    p.add_argument("--engine-inline", type=int, default=None, metavar="N",
+                   help="with --engine process: up to N streams run on the event loop while no engine process "
+                        "holds any, and move to the processes when more come (default 48; 0: never)")
     p.add_argument("--round-ms", type=float, default=None, metavar="MS",
                    help="under load, start an engine round at most every MS ms (default 40): longer "
                         "rounds cost less CPU per stream and add up to that much wait")
@@ -101,7 +104,8 @@ def serve_command(args: argparse.Namespace) -> int:
                  if v is not None}
     limits = replace(limits, **overrides)
     token = args.token or os.environ.get(TOKEN_ENV) or None
-    for flag, value in (("--engine-processes", args.engine_processes), ("--engine-fill", args.engine_fill)):
+    for flag, value in (("--engine-processes", args.engine_processes), ("--engine-fill", args.engine_fill),
+                        ("--engine-inline", args.engine_inline)):
         if value is not None and args.engine != "process":
             print(f"live2d-sync serve: {flag} needs --engine process", file=sys.stderr)
             return 2
@@ -113,7 +117,7 @@ def serve_command(args: argparse.Namespace) -> int:
     config = ServerConfig(host=args.host, port=args.port, token=token, allow_origins=tuple(args.allow_origin),
                           default_character=args.character, limits=limits, engine=args.engine,
                           round_ms=args.round_ms, engine_processes=_engine_processes(args),
-                          engine_fill_streams=args.engine_fill,
+                          engine_fill_streams=args.engine_fill, engine_inline_streams=args.engine_inline,
                           redis_url=args.redis, model=default_model, models=models,
                           recordings_dir=getattr(args, "recordings", None))
     try:

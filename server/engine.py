@@ -13,7 +13,9 @@ Where a round runs is a *backend*:
   shares the GIL with the event loop.
 - ``process``: child processes (``serve`` starts one per core), each holding a share of the
   streams' engine state; a round is one message each way over each child's socket, which the
-  event loop writes and reads itself, and the children run side by side.
+  event loop writes and reads itself, and the children run side by side. While the server
+  holds few streams (``INLINE_STREAMS``), their rounds run on the event loop itself, and the
+  stream that takes the count past that moves them to the children.
 
 Streams of a round are pushed together with the engine's ``push_many_blocks([(stream,
 samples)])``, which runs their LSTM steps as one batched call per time step (falling back to
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import logging
 import os
 import pickle
 import socket
@@ -38,6 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 BACKENDS = ("thread", "process")
+log = logging.getLogger("live2d_sync.server.engine")
 
 
 def new_stream(sample_rate: int, fps: float, mouth_set: str, model: str | None = None):
@@ -187,13 +191,16 @@ class ThreadBackend:
 
 @dataclass(frozen=True)
 class RemoteStream:
-    """A stream whose engine state lives in an engine process (``child``: which one)."""
+    """A stream of the process backend, by id: its engine state lives on the event loop or in
+    an engine process, as ProcessBackend places and moves it."""
 
     id: int
     sample_rate: int
     lookahead_ms: float
-    child: int = 0
-    generation: int = 0   # which start of that child holds it: a restarted child holds none
+
+
+# A stream's home when its rounds run on the event loop itself (ProcessBackend.INLINE_STREAMS).
+ON_LOOP = -1
 
 
 def _child_main(conn) -> None:
@@ -214,6 +221,16 @@ def _child_main(conn) -> None:
                 conn.send((float(s.lookahead_ms), None))
             except Exception as e:
                 conn.send((None, e))
+        elif kind == "adopt":
+            # Streams moved here from the event loop: each one's pickled state (LipSync pickles).
+            errors = []
+            for sid, blob in msg[1]:
+                try:
+                    streams[sid] = pickle.loads(blob)
+                    errors.append(None)
+                except Exception as e:
+                    errors.append(e)
+            conn.send(errors)
         elif kind == "round":
             _, work, drops = msg
             for sid in drops:
@@ -362,10 +379,11 @@ class _Child:
 
 
 class ProcessBackend:
-    """Rounds in ``processes`` child processes, each holding a share of the streams. A round
-    sends every child its streams' audio before waiting for any, so the children run side by
-    side on their own cores. Runs on the event loop (one request at a time: the worker's task);
-    a dead child is restarted and the streams it held fail, saying so."""
+    """Rounds in ``processes`` child processes, each holding a share of the streams, and, while
+    the server holds few streams, on the event loop itself. A round sends every child its
+    streams' audio before running the loop's share and before waiting for any child, so the
+    children run side by side on their own cores. Runs on the event loop (one request at a
+    time: the worker's task); a dead child is restarted and the streams it held fail, saying so."""
 
     name = "process"
     # A new stream goes to the first child holding fewer than this many, else to the one holding
@@ -373,23 +391,50 @@ class ProcessBackend:
     # woken from sleep starts cold), so light loads share one child's rounds, and heavy loads
     # are still split evenly (docs/performance.md, Load).
     FILL_STREAMS = 48
+    # Up to this many streams at the model's sample rate, while no child holds any, run their
+    # rounds on the event loop: no child to wake, no audio and frames across a socket (14 % less
+    # CPU at 40 streams). The stream that takes the count past it sends them all to the
+    # children (each one's state pickled, so it goes on exactly), where heavy loads run.
+    INLINE_STREAMS = 48
 
-    def __init__(self, processes: int = 1, fill_streams: int | None = None):
+    def __init__(self, processes: int = 1, fill_streams: int | None = None, inline_streams: int | None = None):
         if processes < 1:
             raise ValueError(f"engine processes must be at least 1, not {processes}")
         self.fill_streams = self.FILL_STREAMS if fill_streams is None else fill_streams
+        self.inline_streams = self.INLINE_STREAMS if inline_streams is None else inline_streams
         self._ids = itertools.count(1)
         self._children = [_Child() for _ in range(processes)]
-        self.batched = _batched_push() is not None
+        self._push_many = _batched_push()
+        self.batched = self._push_many is not None
+        self._on_loop: dict[int, Any] = {}               # id -> engine stream, of those run on the loop
+        self._home: dict[int, tuple[int, int]] = {}      # id -> (child, or ON_LOOP; that child's generation)
+        self._dropped: dict[int, list[int]] = {}         # child -> ids it is to forget with its next round
+        self._lost: dict[int, BaseException] = {}        # id -> why it failed on its way to a child
+        self.moved = 0                                   # streams moved from the loop to a child
 
     @property
     def processes(self) -> int:
         return len(self._children)
 
+    def held(self) -> int:
+        return len(self._on_loop) + sum(len(c.streams) for c in self._children)
+
+    def stats(self) -> dict[str, int]:
+        return {"streams_on_loop": len(self._on_loop), "streams_moved": self.moved}
+
     async def new_stream(self, sample_rate: int, fps: float, mouth_set: str, model: str | None = None,
                          child: int | None = None) -> RemoteStream:
-        """``child``: the engine process to hold it (None: chosen by FILL_STREAMS)."""
+        """``child``: the engine process to hold it, or ON_LOOP (None: INLINE_STREAMS and
+        FILL_STREAMS choose)."""
         sid = next(self._ids)
+        if child == ON_LOOP or (child is None and len(self._on_loop) < self.inline_streams
+                                and not any(c.streams for c in self._children)):
+            # On a worker thread: a model's first stream loads its ONNX file.
+            s = await asyncio.get_running_loop().run_in_executor(None, new_stream, sample_rate, fps, mouth_set, model)
+            if child == ON_LOOP or s.can_pickle:   # one that cannot pickle could never move
+                self._on_loop[sid] = s
+                self._home[sid] = (ON_LOOP, 0)
+                return RemoteStream(sid, sample_rate, float(s.lookahead_ms))
         k = child if child is not None else self._place()
         holder = self._children[k]
         await holder.ensure()
@@ -400,41 +445,96 @@ class ProcessBackend:
         if exc is not None:
             raise exc
         holder.streams.add(sid)
-        return RemoteStream(sid, sample_rate, lookahead, k, holder.generation)
+        self._home[sid] = (k, holder.generation)
+        return RemoteStream(sid, sample_rate, lookahead)
 
     def forget(self, drops) -> None:
         """Stop counting these streams as held, before the round that places this round's new
-        streams (the drops themselves reach the children with that round)."""
+        streams (the children forget theirs with that round)."""
         for s in drops:
-            child = self._children[s.child]
-            if s.generation == child.generation:
-                child.streams.discard(s.id)
+            k, generation = self._home.pop(s.id, (None, 0))
+            self._lost.pop(s.id, None)
+            if k == ON_LOOP:
+                self._on_loop.pop(s.id, None)
+            elif k is not None and generation == self._children[k].generation:
+                self._children[k].streams.discard(s.id)
+                self._dropped.setdefault(k, []).append(s.id)
 
     def _place(self) -> int:
         held = [len(c.streams) for c in self._children]
         return next((k for k, n in enumerate(held) if n < self.fill_streams),
                     min(range(len(held)), key=held.__getitem__))
 
+    async def _move_to_children(self) -> None:
+        """Every stream on the loop that can move, to the children (FILL_STREAMS places them)."""
+        t0 = time.perf_counter()
+        for child in self._children:
+            await child.ensure()
+        parts: dict[int, list[tuple[int, bytes]]] = {}
+        for sid, s in list(self._on_loop.items()):
+            try:
+                blob = pickle.dumps(s, pickle.HIGHEST_PROTOCOL)
+            except TypeError:     # a resampling stream (a start-up probe): it stays
+                continue
+            k = self._place()
+            parts.setdefault(k, []).append((sid, blob))
+            self._children[k].streams.add(sid)
+            self._home[sid] = (k, self._children[k].generation)
+            del self._on_loop[sid]
+        sent = [(self._children[k], items, self._children[k].link.request(("adopt", items)))
+                for k, items in parts.items()]
+        for child, items, answer in sent:
+            try:
+                errors = await answer
+            except _LINK_ERRORS as e:
+                errors = [child.died(e)] * len(items)
+            for (sid, _), e in zip(items, errors):
+                if e is None:
+                    self.moved += 1
+                else:
+                    child.streams.discard(sid)
+                    self._home.pop(sid, None)
+                    self._lost[sid] = e
+        log.info("%d streams moved from the event loop to the engine processes in %.1f ms",
+                 sum(map(len, parts.values())), 1000 * (time.perf_counter() - t0))
+
     async def round(self, work, drops) -> list:
         for child in self._children:
             if child.generation and not child.alive:   # died since the last round
                 await child.ensure()
+        if self._on_loop and self.held() > self.inline_streams:
+            await self._move_to_children()
         out: list = [None] * len(work)
-        parts: dict[int, tuple[list, list, list]] = {}   # child -> (work index, items, drops)
+        parts: dict[int, tuple[list, list]] = {}   # child -> (work index, items)
+        local = []                                 # (work index, id, audio, flush) of streams on the loop
         for i, (s, x, f) in enumerate(work):
-            child = self._children[s.child]
-            if s.generation != child.generation:          # held by a start that died
+            k, generation = self._home.get(s.id, (None, 0))
+            if k == ON_LOOP:
+                local.append((i, s.id, x, f))
+                continue
+            if k is None:
+                out[i] = (None, self._lost.pop(s.id, None) or KeyError("the stream is gone from the engine"))
+                continue
+            child = self._children[k]
+            if generation != child.generation:           # held by a start that died
                 out[i] = (None, child.lost)
                 continue
-            part = parts.setdefault(s.child, ([], [], []))
+            part = parts.setdefault(k, ([], []))
             part[0].append(i)
             part[1].append((s.id, x, f))
-        for s in drops:      # no longer counted: the worker called forget first
-            if s.generation == self._children[s.child].generation:
-                parts.setdefault(s.child, ([], [], []))[2].append(s.id)
-        # Every child gets its round before any answer is awaited.
-        sent = [(self._children[k], idx, items, self._children[k].link.request(("round", items, dropped)))
-                for k, (idx, items, dropped) in parts.items()]
+        dropped, self._dropped = self._dropped, {}
+        for k in dropped:
+            parts.setdefault(k, ([], []))
+        # Every child gets its round before the loop's share runs and any answer is awaited.
+        sent = [(self._children[k], idx, items, self._children[k].link.request(("round", items, dropped.get(k, []))))
+                for k, (idx, items) in parts.items()]
+        if local:
+            results = run_round([(self._on_loop[sid], x, f) for _, sid, x, f in local], self._push_many)
+            for (i, sid, _, flush), r in zip(local, results):
+                out[i] = r
+                if flush or r[1] is not None:
+                    self._on_loop.pop(sid, None)
+                    self._home.pop(sid, None)
         for child, idx, items, answer in sent:
             try:
                 got = await answer
@@ -445,9 +545,11 @@ class ProcessBackend:
                 out[i] = r
                 if flush or r[1] is not None:
                     child.streams.discard(sid)
+                    self._home.pop(sid, None)
         return out
 
     async def close(self) -> None:
+        self._on_loop.clear()
         for child in self._children:
             await child.close()
 
@@ -567,12 +669,13 @@ class EngineWorker:
     FULL_PACE_STREAMS = 16
 
     def __init__(self, backend: str = "thread", history: int = 4096, round_period_ms: float | None = None,
-                 processes: int = 1, fill_streams: int | None = None):
+                 processes: int = 1, fill_streams: int | None = None, inline_streams: int | None = None):
         self.round_period_s = (self.ROUND_PERIOD_MS if round_period_ms is None else round_period_ms) / 1000.0
         self._clock = RoundClock(self.round_period_s, self.FULL_PACE_STREAMS)
         if backend not in BACKENDS:
             raise ValueError(f"engine backend {backend!r} is not one of {', '.join(BACKENDS)}")
-        self.backend = ProcessBackend(processes, fill_streams) if backend == "process" else ThreadBackend()
+        self.backend = (ProcessBackend(processes, fill_streams, inline_streams) if backend == "process"
+                        else ThreadBackend())
         self._jobs: set[StreamJob] = set()      # jobs with audio or a flush waiting
         self._calls: list[tuple[tuple, asyncio.Future]] = []
         self._drops: list[Any] = []             # streams to forget in the next round
@@ -773,4 +876,5 @@ class EngineWorker:
             "push_audio_ms_p50": pct(self.push_ms_audio, 50), "push_audio_ms_p95": pct(self.push_ms_audio, 95),
             "round_size_mean": round(float(np.mean(self.round_size)), 2) if self.round_size else None,
             "round_size_max": max(self.round_size) if self.round_size else None,
+            **(self.backend.stats() if hasattr(self.backend, "stats") else {}),
         }

@@ -170,6 +170,36 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
         assert np.array_equal(fa.viseme, fb.viseme) and np.array_equal(fa.probabilities, fb.probabilities)
 
 
+def test_a_stream_pickled_mid_way_goes_on_bit_for_bit_in_the_rounds(speech_16k, monkeypatch):
+    """The server moves a stream to an engine process by pickling it: the copy gives exactly the
+    blocks the original would, and still joins its round's array stages with the other streams
+    (it takes this process's settings objects again). A stream that resamples says it cannot."""
+    import pickle
+
+    from live2d_sync.engine import lipsync
+    from live2d_sync.engine.lipsync import push_many_blocks
+    audio = np.tile(speech_16k, 4)
+    offsets = [0, 3000, 9000, 16000, 20000, 31000, 40000, 47000, 52000]
+    many = [LipSync() for _ in offsets]
+    solo = [LipSync() for _ in offsets]
+    sizes = []
+    real = lipsync._finish_many
+    monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: sizes.append(len(s)) or real(s, p))
+    for r in range(60):
+        if r == 25:
+            many = [pickle.loads(pickle.dumps(ls)) for ls in many]
+            assert len({ls._round_key for ls in many} | {solo[0]._round_key}) == 1
+            sizes.clear()
+        chunks = [audio[p + 640 * r:p + 640 * (r + 1)] for p in offsets]
+        for ls, x, g in zip(solo, chunks, push_many_blocks(list(zip(many, chunks)))):
+            want = ls.push_block(x)
+            assert g.start == want.start and np.array_equal(g.viseme, want.viseme)
+            assert np.array_equal(g.probabilities, want.probabilities) and np.array_equal(g.intensity, want.intensity)
+    assert sizes and max(sizes) == len(offsets)
+    with pytest.raises(TypeError, match="resampling its 48000 Hz input"):
+        pickle.dumps(LipSync(48000))
+
+
 def test_closure_factor_comes_with_the_model_unless_the_timeline_sets_one(speech_16k, tmp_path):
     """A model's stored closure factor sets how readily it closes the mouth; an explicit one wins."""
     onnx = pytest.importorskip("onnx")

@@ -541,6 +541,8 @@ def test_serve_refuses_an_engine_fill_it_cannot_use():
     out = subprocess.run([sys.executable, "-m", "server", "serve", "--port", "0", "--engine", "thread",
                           "--engine-fill", "4"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert out.returncode == 2 and "--engine-fill needs --engine process" in out.stderr
+    with pytest.raises(ValueError, match="--engine-inline -1"):
+        ServerConfig(engine="process", engine_inline_streams=-1).check()
 
 
 # --- the engine in a child process -------------------------------------------------------------
@@ -572,7 +574,8 @@ def test_engine_processes_share_the_streams_and_each_gets_the_export_frames(fill
     first process up to its share before the second takes any, and every stream still gets
     exactly the export's frames."""
     rate, chunks = pcm16_chunks(CLIP)
-    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=fill)) as s:
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=fill,
+                                   engine_inline_streams=0)) as s:
         children = s.server.worker.backend._children
         assert all(c.proc is not None and c.proc.is_alive() for c in children)  # warmed before accepting
 
@@ -620,7 +623,8 @@ def test_a_dead_engine_process_loses_only_its_own_streams():
     afterwards works."""
     import signal
     rate, chunks = pcm16_chunks(CLIP)
-    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=1)) as s:
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_fill_streams=1,
+                                   engine_inline_streams=0)) as s:
         backend = s.server.worker.backend
 
         async def publish_through(room):
@@ -664,6 +668,64 @@ def test_a_dead_engine_process_loses_only_its_own_streams():
         assert len(ok) == 1 and [as_export_entry(e) for e in visemes(ok[0])] == expected_frames()
         _, events = run(publish(f"{s.ws_url}/v1/stream?room=after", {"type": "hello", "sample_rate": rate}, chunks))
         assert [as_export_entry(e) for e in visemes(events)] == expected_frames()
+
+
+def test_the_first_streams_run_on_the_loop_and_move_to_the_engine_processes_past_its_share():
+    """With the process engine, the first streams run on the event loop (no engine process holds
+    them); the stream that takes the count past that share sends them to the engine processes
+    mid-stream, and every stream, moved or not, gets exactly the export's frames."""
+    rate, chunks = pcm16_chunks(CLIP)
+    hello = {"type": "hello", "sample_rate": rate}
+    with ServerThread(ServerConfig(port=0, engine="process", engine_processes=2, engine_inline_streams=2)) as s:
+        def placed(srv):
+            b = srv.worker.backend
+            return len(b._on_loop), [len(c.streams) for c in b._children]
+        seen = []
+
+        async def go():
+            # Paced at real time: the clip's 1.9 s leave the move well inside both streams.
+            first = [asyncio.ensure_future(publish(f"{s.ws_url}/v1/stream?room=loop{i}", hello, chunks, paced_s=0.02))
+                     for i in range(2)]
+            for _ in range(200):
+                await asyncio.sleep(0.02)
+                seen.append(s.call(placed))
+                if seen[-1] == (2, [0, 0]):
+                    break
+            await asyncio.sleep(0.2)
+            third = asyncio.ensure_future(publish(f"{s.ws_url}/v1/stream?room=loop2", hello, chunks, paced_s=0.02))
+            await asyncio.sleep(0.3)
+            seen.append(s.call(placed))
+            return await asyncio.gather(*first, third)
+        outs = run(go())
+        assert (2, [0, 0]) in seen
+        assert seen[-1][0] == 0 and sum(seen[-1][1]) == 3
+        want = expected_frames()
+        for _, events in outs:
+            assert [as_export_entry(e) for e in visemes(events)] == want
+        engine = json.loads(http(s, "/v1/stats")[2])["engine"]
+        assert engine["streams_moved"] == 2 and engine["streams_on_loop"] == 0
+
+
+def test_a_stream_the_server_resamples_runs_in_an_engine_process():
+    """A stream not at the model's rate (its resampler's state cannot move) never runs on the
+    event loop, so it cannot keep a heavy load there."""
+    import soxr
+    x, rate = sf.read(str(CLIP), dtype="float32")
+    y = (np.clip(soxr.resample(x, rate, 48000), -1, 1) * 32767).astype("<i2")
+    chunks = [y[i:i + 960].tobytes() for i in range(0, len(y), 960)]
+    with ServerThread(ServerConfig(port=0, engine="process", engine_inline_streams=4)) as s:
+        held = []
+
+        async def go():
+            async with connect(f"{s.ws_url}/v1/stream?room=r48") as ws:
+                await ws.send(json.dumps({"type": "hello", "sample_rate": 48000}))
+                assert (await recv_json(ws))["type"] == "ready"
+                for c in chunks[:20]:
+                    await ws.send(c)
+                held.append(s.call(lambda srv: (len(srv.worker.backend._on_loop),
+                                                [len(c.streams) for c in srv.worker.backend._children])))
+        run(go())
+        assert held == [(0, [1])]
 
 
 def test_process_engine_refusal_and_disconnect(srv_process):

@@ -173,6 +173,25 @@ def _scratch_for(cfg: "FeatureConfig") -> _Scratch:
     return s
 
 
+_shared_matrices: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _analysis_matrices(cfg: FeatureConfig, vtlp_alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(window (win,), mel filterbank (n_fft // 2 + 1, n_mels), DCT (n_mels, n_mfcc)) for the
+    settings: read-only and shared by every stream without warping (a server's hundred streams
+    keep one set), made afresh for each warp (training draws a new one per utterance)."""
+    key = cfg.to_json() if vtlp_alpha == 1.0 else None
+    got = _shared_matrices.get(key) if key else None
+    if got is None:
+        got = (np.hamming(cfg.win).astype(np.float64), mel_filterbank(cfg, vtlp_alpha).T.copy(),
+               dct_matrix(cfg.n_mfcc, cfg.n_mels))
+        for a in got:
+            a.flags.writeable = False
+        if key:
+            _shared_matrices[key] = got
+    return got
+
+
 class FeatureStream:
     """Incremental feature extractor: push 16 kHz samples, get the feature frames that are final.
 
@@ -185,15 +204,23 @@ class FeatureStream:
         self.cfg = cfg
         # Training augmentation only (see :func:`fill_mel_gap`); inference never masks.
         self._gap = mel_gap
-        self._window = np.hamming(cfg.win).astype(np.float64)
-        self._mel = mel_filterbank(cfg, vtlp_alpha).T.copy()
-        self._dct = dct_matrix(cfg.n_mfcc, cfg.n_mels)
+        self._vtlp_alpha = vtlp_alpha
+        self._window, self._mel, self._dct = _analysis_matrices(cfg, vtlp_alpha)
         if cfg.cmn_ms:
             alpha = 1.0 - np.exp(-cfg.hop_ms / cfg.cmn_ms)
             self._cmn_b, self._cmn_a = np.array([alpha]), np.array([1.0, alpha - 1.0])
             # The gate's level in the log-energy column's units (log of a window's summed squares).
             self._cmn_gate = np.log(cfg.win * (10.0 ** (cfg.cmn_gate_dbfs / 20.0)) ** 2)
         self.reset()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_window"], state["_mel"], state["_dct"]   # made again from the settings
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._window, self._mel, self._dct = _analysis_matrices(self.cfg, self._vtlp_alpha)
 
     def reset(self) -> None:
         cfg = self.cfg

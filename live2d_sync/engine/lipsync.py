@@ -175,11 +175,20 @@ def frames_of(block: FrameBlock, fps: int, mouth_set: str) -> list[Frame]:
     return out
 
 
+# The timeline streams get unless told otherwise: one object, since a round's array stages
+# group streams by their settings' identity (LipSync._round_key).
+_DEFAULT_TIMELINE = TimelineConfig()
+
+
 class LipSync:
-    """Streaming lip sync for one voice. Not thread-safe; the model it uses is shared."""
+    """Streaming lip sync for one voice. Not thread-safe; the model it uses is shared.
+
+    A stream at the model's sample rate pickles (a server moves one between processes): the
+    model is saved as where it came from and loaded again, and the copy goes on exactly as the
+    original would."""
 
     def __init__(self, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
-                 model: VisemeModel | str | Path | None = None, timeline: TimelineConfig = TimelineConfig()):
+                 model: VisemeModel | str | Path | None = None, timeline: TimelineConfig = _DEFAULT_TIMELINE):
         if fps not in SUPPORTED_FPS:
             raise ValueError(f"fps {fps!r} is not supported (choose one of {', '.join(map(str, SUPPORTED_FPS))})")
         if mouth_set not in MOUTH_SETS:
@@ -189,6 +198,8 @@ class LipSync:
         self.mouth_set = mouth_set
         self.names = MOUTH_SETS[mouth_set]
         self.model = model if isinstance(model, VisemeModel) else load_model(str(model) if model else None)
+        # What load_model is given to load it again in another process (None: the shipped model).
+        self._model_source = str(self.model.path) if isinstance(model, VisemeModel) else (str(model) if model else None)
         self.timeline = timeline
         info = self.model.info
         self.features_cfg = info.features
@@ -222,9 +233,38 @@ class LipSync:
         # What a round's array stages group streams by: their settings (by identity); None
         # where a subclass changes a step those stages stand in for, so it always takes its
         # own calls.
-        key = (id(self.model), id(info.features), id(timeline), fps, mouth_set, self._closed_gain)
-        self._round_key = key if _batches_as_arrays(type(self)) else None
+        self._set_round_key()
         self.reset()
+
+    def _set_round_key(self) -> None:
+        key = (id(self.model), id(self.model.info.features), id(self.timeline), self.fps, self.mouth_set,
+               self._closed_gain)
+        self._round_key = key if _batches_as_arrays(type(self)) else None
+
+    @property
+    def can_pickle(self) -> bool:
+        """Whether the stream pickles: not while it resamples its input (soxr's state does not)."""
+        return self._resampler._stream is None
+
+    def __getstate__(self) -> dict:
+        if not self.can_pickle:
+            raise TypeError(f"a stream resampling its {self.sample_rate} Hz input cannot be copied "
+                            "(the resampler's state does not pickle)")
+        state = self.__dict__.copy()
+        del state["model"], state["_round_key"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.model = load_model(self._model_source)
+        features = self.model.info.features
+        if features != self.features_cfg:
+            raise ValueError(f"model {self._model_source or 'shipped'} no longer has the stream's feature settings")
+        # The settings objects of this process, so the copy joins its rounds' array stages.
+        self.features_cfg = self._features.cfg = features
+        if self.timeline == _DEFAULT_TIMELINE:
+            self.timeline = self._rest.cfg = self._filter.cfg = self._hold.cfg = _DEFAULT_TIMELINE
+        self._set_round_key()
 
     @property
     def lookahead_ms(self) -> float:
