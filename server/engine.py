@@ -468,16 +468,18 @@ class ProcessBackend:
     async def _move_to_children(self) -> None:
         """Every stream on the loop that can move, to the children (FILL_STREAMS places them)."""
         t0 = time.perf_counter()
-        for child in self._children:
-            await child.ensure()
+        try:
+            for child in self._children:
+                await child.ensure()
+        except Exception as e:    # no process to take them: they keep running here
+            log.warning("streams stay on the event loop: an engine process did not start (%s)", e)
+            return
         parts: dict[int, list[tuple[int, bytes]]] = {}
         for sid, s in list(self._on_loop.items()):
-            try:
-                blob = pickle.dumps(s, pickle.HIGHEST_PROTOCOL)
-            except TypeError:     # a resampling stream (a start-up probe): it stays
+            if not s.can_pickle:      # a resampling stream (a start-up probe): it stays
                 continue
             k = self._place()
-            parts.setdefault(k, []).append((sid, blob))
+            parts.setdefault(k, []).append((sid, pickle.dumps(s, pickle.HIGHEST_PROTOCOL)))
             self._children[k].streams.add(sid)
             self._home[sid] = (k, self._children[k].generation)
             del self._on_loop[sid]
@@ -502,7 +504,7 @@ class ProcessBackend:
         for child in self._children:
             if child.generation and not child.alive:   # died since the last round
                 await child.ensure()
-        if self._on_loop and self.held() > self.inline_streams:
+        if self._on_loop and self.held() > self.inline_streams and any(s.can_pickle for s in self._on_loop.values()):
             await self._move_to_children()
         out: list = [None] * len(work)
         parts: dict[int, tuple[list, list]] = {}   # child -> (work index, items)

@@ -543,6 +543,9 @@ def test_serve_refuses_an_engine_fill_it_cannot_use():
     assert out.returncode == 2 and "--engine-fill needs --engine process" in out.stderr
     with pytest.raises(ValueError, match="--engine-inline -1"):
         ServerConfig(engine="process", engine_inline_streams=-1).check()
+    out = subprocess.run([sys.executable, "-m", "server", "serve", "--port", "0", "--engine", "thread",
+                          "--engine-inline", "4"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2 and "--engine-inline needs --engine process" in out.stderr
 
 
 # --- the engine in a child process -------------------------------------------------------------
