@@ -205,6 +205,7 @@ def main(argv=None) -> int:
     ap.add_argument("--engine", choices=["thread", "process"], default=None, help="the server's engine backend")
     ap.add_argument("--engine-processes", type=int, default=None, help="serve --engine-processes")
     ap.add_argument("--engine-fill", type=int, default=None, help="serve --engine-fill")
+    ap.add_argument("--engine-inline", type=int, default=None, help="serve --engine-inline")
     ap.add_argument("--round-ms", type=float, default=None, help="the server's round period (serve --round-ms)")
     ap.add_argument("--loop", choices=["asyncio", "uvloop", "auto"], default=None,
                     help="the server's event loop (serve --loop; default: serve's default)")
@@ -218,7 +219,7 @@ def main(argv=None) -> int:
     audio = speech(args.seconds, args.rate)
     ns = [int(v) for v in args.n.split(",")]
     rows = []
-    print(f"engine backend: {args.engine or 'default'}{f' x {args.engine_processes}' if args.engine_processes else ''}{f', fill {args.engine_fill}' if args.engine_fill else ''}; event loop: {args.loop or 'default'}; round period: {args.round_ms or 'default'}; server RSS and CPU include the engine process")
+    print(f"engine backend: {args.engine or 'default'}{f' x {args.engine_processes}' if args.engine_processes else ''}{f', fill {args.engine_fill}' if args.engine_fill else ''}{f', inline {args.engine_inline}' if args.engine_inline is not None else ''}; event loop: {args.loop or 'default'}; round period: {args.round_ms or 'default'}; server RSS and CPU include the engine process")
     print(f"live2d-sync load: each stream {args.seconds:g} s of real speech at {args.rate} Hz in "
           f"{args.chunk_ms:g} ms messages, paced in real time, one watcher each; {os.cpu_count()} cores")
     if args.redis:
@@ -233,7 +234,8 @@ def main(argv=None) -> int:
         extra = (["--engine", args.engine] if args.engine else []) + (["--loop", args.loop] if args.loop else []) + \
             (["--round-ms", f"{args.round_ms:g}"] if args.round_ms is not None else []) + \
             (["--engine-processes", str(args.engine_processes)] if args.engine_processes else []) + \
-            (["--engine-fill", str(args.engine_fill)] if args.engine_fill else [])
+            (["--engine-fill", str(args.engine_fill)] if args.engine_fill else []) + \
+            (["--engine-inline", str(args.engine_inline)] if args.engine_inline is not None else [])
         common = ("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100), *extra)
         if args.redis:
             with ServerProcess(*common, "--redis", args.redis) as srv, \

@@ -47,7 +47,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                         "fewer than N (default 48), else to the emptiest; 1 spreads streams evenly from the first")
     p.add_argument("--engine-inline", type=int, default=None, metavar="N",
                    help="with --engine process: up to N streams run on the event loop while no engine process "
-                        "holds any, and move to the processes when more come (default 48; 0: never)")
+                        "holds any, and move to the processes when more come (default 64; 0: never)")
     p.add_argument("--round-ms", type=float, default=None, metavar="MS",
                    help="under load, start an engine round at most every MS ms (default 40): longer "
                         "rounds cost less CPU per stream and add up to that much wait")

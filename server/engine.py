@@ -393,9 +393,10 @@ class ProcessBackend:
     FILL_STREAMS = 48
     # Up to this many streams at the model's sample rate, while no child holds any, run their
     # rounds on the event loop: no child to wake, no audio and frames across a socket (4-5 %
-    # less server CPU at 40 streams). The stream that takes the count past it sends them all to
-    # the children (each one's state pickled, so it goes on exactly), where heavy loads run.
-    INLINE_STREAMS = 48
+    # less server CPU at 40 streams, 20 % at 64, where two children would wake). The stream that
+    # takes the count past it sends them all to the children (each one's state pickled, so it
+    # goes on exactly), where heavy loads run: at 80-100 on the loop p99 rose by 30-40 ms.
+    INLINE_STREAMS = 64
 
     def __init__(self, processes: int = 1, fill_streams: int | None = None, inline_streams: int | None = None):
         if processes < 1:
