@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 
 from . import __version__
-from .engine import ON_LOOP, EngineWorker
+from .engine import EngineWorker
 from .protocol import (
     CLOSE_GOING_AWAY, FORMATS, MOUTH_SETS, PROTOCOL_VERSION, SUPPORTED_FPS, EventQueue, Hello, Hub, Limits,
     PcmDecoder, ProtocolError, RateGovernor, dumps, end_message, parse_control, parse_hello, ready_message,
@@ -904,14 +904,12 @@ async def _on_startup(app: web.Application) -> None:
     srv = app[SERVER]
     srv.worker.start()
     if srv.config.preload:
-        # Every engine process loads every model now (named models too), not on a first hello:
-        # a probe stream on each.
-        # And the event loop, where the process engine runs its first streams (ON_LOOP).
-        places = list(range(max(1, srv.worker.backend.processes)))
-        if getattr(srv.worker.backend, "inline_streams", 0):
-            places.append(ON_LOOP)
+        # Every place that holds streams (each engine process, and the event loop where the
+        # process engine runs its first ones) loads every model now (named models too), not on
+        # a first hello: a probe stream on each.
         for k, path in enumerate([srv.config.model, *srv.config.models.values()]):
-            probes = [await srv.worker.new_stream(48000, 24, "canonical", path, child=c) for c in places]
+            probes = [await srv.worker.new_stream(48000, 24, "canonical", path, child=c)
+                      for c in srv.worker.backend.preload_places]
             if k == 0:
                 srv.lookahead_ms = float(probes[0].lookahead_ms)
             for probe in probes:

@@ -179,10 +179,16 @@ class ThreadBackend:
         return await asyncio.get_running_loop().run_in_executor(
             self._executor, new_stream, sample_rate, fps, mouth_set, model)
 
+    # Where the start-up probes load every model: the worker thread.
+    preload_places = (None,)
+
     def forget(self, drops) -> None:
         """Nothing to count: this backend places no streams."""
 
-    async def round(self, work, drops) -> list:
+    def stats(self) -> dict[str, int]:
+        return {}
+
+    async def round(self, work) -> list:
         return await asyncio.get_running_loop().run_in_executor(self._executor, run_round, work, self._batched)
 
     async def close(self) -> None:
@@ -405,8 +411,7 @@ class ProcessBackend:
         self.inline_streams = self.INLINE_STREAMS if inline_streams is None else inline_streams
         self._ids = itertools.count(1)
         self._children = [_Child() for _ in range(processes)]
-        self._push_many = _batched_push()
-        self.batched = self._push_many is not None
+        self._batched = _batched_push()
         self._on_loop: dict[int, Any] = {}               # id -> engine stream, of those run on the loop
         self._home: dict[int, tuple[int, int]] = {}      # id -> (child, or ON_LOOP; that child's generation)
         self._dropped: dict[int, list[int]] = {}         # child -> ids it is to forget with its next round
@@ -416,6 +421,15 @@ class ProcessBackend:
     @property
     def processes(self) -> int:
         return len(self._children)
+
+    @property
+    def batched(self) -> bool:
+        return self._batched is not None
+
+    @property
+    def preload_places(self) -> tuple[int, ...]:
+        """Where the start-up probes load every model: each child, and the loop when it runs streams."""
+        return (*range(len(self._children)), *((ON_LOOP,) if self.inline_streams else ()))
 
     def held(self) -> int:
         return len(self._on_loop) + sum(len(c.streams) for c in self._children)
@@ -451,7 +465,7 @@ class ProcessBackend:
 
     def forget(self, drops) -> None:
         """Stop counting these streams as held, before the round that places this round's new
-        streams (the children forget theirs with that round)."""
+        streams (the children forget theirs with the next round)."""
         for s in drops:
             k, generation = self._home.pop(s.id, (None, 0))
             self._lost.pop(s.id, None)
@@ -501,7 +515,7 @@ class ProcessBackend:
         log.info("%d streams moved from the event loop to the engine processes in %.1f ms",
                  sum(map(len, parts.values())), 1000 * (time.perf_counter() - t0))
 
-    async def round(self, work, drops) -> list:
+    async def round(self, work) -> list:
         for child in self._children:
             if child.generation and not child.alive:   # died since the last round
                 await child.ensure()
@@ -532,7 +546,7 @@ class ProcessBackend:
         sent = [(self._children[k], idx, items, self._children[k].link.request(("round", items, dropped.get(k, []))))
                 for k, (idx, items) in parts.items()]
         if local:
-            results = run_round([(self._on_loop[sid], x, f) for _, sid, x, f in local], self._push_many)
+            results = run_round([(self._on_loop[sid], x, f) for _, sid, x, f in local], self._batched)
             for (i, sid, _, flush), r in zip(local, results):
                 out[i] = r
                 if flush or r[1] is not None:
@@ -786,7 +800,7 @@ class EngineWorker:
                 call_results.append((None, e))
         if not work and not drops:
             return call_results, []
-        return call_results, await self.backend.round(work, drops)
+        return call_results, await self.backend.round(work)
 
     async def _run(self) -> None:
         assert self._wake is not None and self._loop is not None
@@ -879,5 +893,5 @@ class EngineWorker:
             "push_audio_ms_p50": pct(self.push_ms_audio, 50), "push_audio_ms_p95": pct(self.push_ms_audio, 95),
             "round_size_mean": round(float(np.mean(self.round_size)), 2) if self.round_size else None,
             "round_size_max": max(self.round_size) if self.round_size else None,
-            **(self.backend.stats() if hasattr(self.backend, "stats") else {}),
+            **self.backend.stats(),
         }

@@ -170,6 +170,14 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
         assert np.array_equal(fa.viseme, fb.viseme) and np.array_equal(fa.probabilities, fb.probabilities)
 
 
+def test_one_model_instance_per_file_however_its_path_is_written():
+    """Streams given the shipped model by None, a path or a string share one session, so a
+    round batches them together."""
+    from live2d_sync.engine.model import load_model, shipped_model_path
+    p = shipped_model_path()
+    assert load_model() is load_model(p) is load_model(str(p)) is LipSync(model=str(p)).model
+
+
 def test_a_stream_pickled_mid_way_goes_on_bit_for_bit_in_the_rounds(speech_16k, monkeypatch):
     """The server moves a stream to an engine process by pickling it: the copy gives exactly the
     blocks the original would, and still joins its round's array stages with the other streams

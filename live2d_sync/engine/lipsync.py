@@ -197,9 +197,7 @@ class LipSync:
         self.fps = fps
         self.mouth_set = mouth_set
         self.names = MOUTH_SETS[mouth_set]
-        self.model = model if isinstance(model, VisemeModel) else load_model(str(model) if model else None)
-        # What load_model is given to load it again in another process (None: the shipped model).
-        self._model_source = str(self.model.path) if isinstance(model, VisemeModel) else (str(model) if model else None)
+        self.model = model if isinstance(model, VisemeModel) else load_model(model)
         self.timeline = timeline
         info = self.model.info
         self.features_cfg = info.features
@@ -243,23 +241,24 @@ class LipSync:
 
     @property
     def can_pickle(self) -> bool:
-        """Whether the stream pickles: not while it resamples its input (soxr's state does not)."""
-        return self._resampler._stream is None
+        """Whether the stream pickles: not when it resamples its input (soxr's state does not)."""
+        return self._same_rate
 
     def __getstate__(self) -> dict:
         if not self.can_pickle:
             raise TypeError(f"a stream resampling its {self.sample_rate} Hz input cannot be copied "
                             "(the resampler's state does not pickle)")
         state = self.__dict__.copy()
-        del state["model"], state["_round_key"]
+        state["model"] = self.model.path     # loaded again where the copy lands (load_model)
+        del state["_round_key"]
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self.model = load_model(self._model_source)
+        self.model = load_model(state["model"])
         features = self.model.info.features
         if features != self.features_cfg:
-            raise ValueError(f"model {self._model_source or 'shipped'} no longer has the stream's feature settings")
+            raise ValueError(f"model {self.model.path} no longer has the stream's feature settings")
         # The settings objects of this process, so the copy joins its rounds' array stages.
         self.features_cfg = self._features.cfg = features
         if self.timeline == _DEFAULT_TIMELINE:

@@ -90,7 +90,12 @@ class VisemeModel:
         return probs, (h, c)
 
 
+def load_model(path: str | Path | None = None) -> VisemeModel:
+    """The process-wide instance of a model (the shipped one by default): one per file, however
+    its path is written, so streams given the same file share one session and one round."""
+    return _load_model(str(Path(path or shipped_model_path()).resolve()))
+
+
 @lru_cache(maxsize=8)
-def load_model(path: str | None = None) -> VisemeModel:
-    """The process-wide instance of a model (the shipped one by default)."""
+def _load_model(path: str) -> VisemeModel:
     return VisemeModel(path)
