@@ -153,6 +153,9 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
     real, real_finish = lipsync._read_level_many, lipsync._finish_many
     monkeypatch.setattr(lipsync, "_read_level_many", lambda s, f: calls.append(len(s)) or real(s, f))
     monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: finished.append(len(s)) or real_finish(s, p))
+    from live2d_sync.engine import features
+    steady, real_steady = [], features._all_steady
+    monkeypatch.setattr(features, "_all_steady", lambda s, n: steady.append(real_steady(s, n)) or steady[-1])
     for sizes in plan:
         chunks = [audio[p:p + n] for p, n in zip(pos, sizes)]
         got = push_many_blocks(list(zip(many, chunks)))
@@ -165,9 +168,56 @@ def test_a_round_of_many_streams_gives_each_its_own_pushes_bit_for_bit(speech_16
         pos = [p + n for p, n in zip(pos, sizes)]
     assert calls and max(calls) == len(offsets) and min(calls) < len(offsets)
     assert finished and max(finished) == len(offsets) and min(finished) < len(offsets)
+    assert True in steady and False in steady     # the deltas read as one array, and not
     for a, b in zip(many, solo):
         fa, fb = a.flush_block(), b.flush_block()
         assert np.array_equal(fa.viseme, fb.viseme) and np.array_equal(fa.probabilities, fb.probabilities)
+
+
+def test_streams_in_a_bank_give_each_its_own_pushes_bit_for_bit(speech_16k, monkeypatch):
+    """A server's steady streams keep their state as arrays between rounds (the bank): each
+    still gets exactly the blocks its own pushes give, through pauses (its LSTM state cut) and
+    refreshes, when it misses a round, pushes another size, is pushed alone, pickled, reset or
+    flushed mid-way; and the bank carries most of the pushes."""
+    import pickle
+
+    from live2d_sync.engine import lipsync
+    from live2d_sync.engine.lipsync import push_many_blocks
+    monkeypatch.setattr(lipsync, "REFRESH_HOPS", 300)
+    audio = np.concatenate([_with_pauses(speech_16k), speech_16k] * 2)
+    n_streams, rng = 11, np.random.default_rng(7)
+    many = [LipSync() for _ in range(n_streams)]
+    solo = [LipSync() for _ in range(n_streams)]
+    pos = [int(p) for p in rng.integers(0, 60000, n_streams)]
+    carried, real_back = [], lipsync._Bank._back
+    monkeypatch.setattr(lipsync._Bank, "_back", lambda self, x: carried.append(len(x)) or real_back(self, x))
+
+    def check(g, want):
+        assert g.start == want.start and np.array_equal(g.viseme, want.viseme)
+        assert np.array_equal(g.probabilities, want.probabilities) and np.array_equal(g.intensity, want.intensity)
+
+    pushes = 0
+    for r in range(320):
+        sizes = [640] * n_streams
+        if rng.random() < 0.15:
+            sizes[int(rng.integers(n_streams))] = int(rng.choice([320, 960]))
+        here = [k for k in range(n_streams) if rng.random() > 0.03]
+        chunks = {k: audio[pos[k]:pos[k] + sizes[k]] for k in here}
+        for k, g in zip(here, push_many_blocks([(many[k], chunks[k]) for k in here])):
+            check(g, solo[k].push_block(chunks[k]))
+            pos[k] += sizes[k]
+        pushes += len(here)
+        if r == 150:        # one stream pushed alone, one copied, one started afresh
+            x = audio[pos[0]:pos[0] + 640]
+            check(many[0].push_block(x), solo[0].push_block(x))
+            pos[0] += 640
+            many[1] = pickle.loads(pickle.dumps(many[1]))
+            many[2].reset(), solo[2].reset()
+            assert all(ls._bank is None for ls in many[:3])
+    assert sum(carried) > 0.8 * pushes
+    for a, b in zip(many, solo):
+        check(a.flush_block(), b.flush_block())
+        assert a._bank is None
 
 
 def test_one_model_instance_per_file_however_its_path_is_written():

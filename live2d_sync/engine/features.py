@@ -440,7 +440,7 @@ def push_windows_many(streams: list[FeatureStream], samples: np.ndarray) -> np.n
     cfg, S, m = streams[0].cfg, samples.shape[0], samples.shape[1]
     kept = len(streams[0]._buf)
     buf = np.empty((S, kept + m))
-    buf[:, :kept] = np.stack([fs._buf for fs in streams])
+    buf[:, :kept] = np.array([fs._buf for fs in streams])
     emph = buf[:, kept:]
     emph[:, 0] = samples[:, 0].astype(np.float64) - cfg.preemphasis * np.array([fs._prev for fs in streams])
     np.multiply(samples[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
@@ -451,16 +451,32 @@ def push_windows_many(streams: list[FeatureStream], samples: np.ndarray) -> np.n
         fs._samples_in += m
         fs._buf = row[n_new * cfg.hop:]
         fs._static_done += n_new
-    return np.lib.stride_tricks.as_strided(buf, shape=(S, n_new, cfg.win),
-                                           strides=(buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize),
-                                           writeable=False)
+    # as_strided's view from the array constructor (its Python wrapper costs more than the
+    # buffering): buf is a new C-contiguous array.
+    windows = np.ndarray((S, n_new, cfg.win), np.float64, buf, 0, (buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize))
+    windows.flags.writeable = False
+    return windows
 
 
-def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray]) -> list[np.ndarray]:
+def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray],
+                     stacked: np.ndarray | None = None) -> list[np.ndarray]:
     """:meth:`FeatureStream.push_static` of many streams (a server's round): the delta
     arithmetic of the streams with the same number of new frames runs once on all their rows
     (the same element-wise operations in the same order as ``_deltas_upto``, so the same
-    values), instead of a dozen array calls per stream on 2-4 rows."""
+    values), instead of a dozen array calls per stream on 2-4 rows.
+
+    ``stacked``: the statics as one (S, n, 14) array, when every stream has n. If the streams
+    (the same settings) are then all past their first pushes, their kept statics are read as
+    one (S, 2 * delta_frames, 14) array, without a call per stream."""
+    if stacked is not None and _all_steady(streams, stacked.shape[1]):
+        cfg, n = streams[0].cfg, stacked.shape[1]
+        around = np.concatenate([np.array([fs._hist for fs in streams]), stacked], axis=1)
+        for fs, row in zip(streams, around):
+            # What _delta_rows leaves: the last 2 * d statics, the frames emitted.
+            fs._hist = row[n:]
+            fs._emitted += n
+            fs._hist_start += n
+        return list(_deltas_of(around, n, cfg.delta_frames, cfg.dim))
     out: list[np.ndarray | None] = [None] * len(streams)
     groups: dict[tuple[int, int, int], list[tuple[int, np.ndarray]]] = {}
     for k, (fs, st) in enumerate(zip(streams, statics)):
@@ -470,21 +486,37 @@ def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray]) ->
         else:
             groups.setdefault((got[1], fs.cfg.delta_frames, fs.cfg.dim), []).append((k, got[0]))
     for (n_rows, d, dim), items in groups.items():
-        around = np.stack([a for _, a in items])
-
-        def at(offset):
-            return around[:, d + offset:d + offset + n_rows]
-
-        num = np.zeros((len(items), n_rows, N_STATIC))
-        for n in range(1, d + 1):
-            num += n * (at(n) - at(-n))
-        delta = num / (2.0 * sum(n * n for n in range(1, d + 1)))
-        res = np.empty((len(items), n_rows, dim), np.float32)
-        res[:, :, :N_STATIC] = at(0)
-        res[:, :, N_STATIC:] = delta
+        res = _deltas_of(np.array([a for _, a in items]), n_rows, d, dim)
         for s, (k, _) in enumerate(items):
             out[k] = res[s]
     return out
+
+
+def _all_steady(streams: list[FeatureStream], n: int) -> bool:
+    """Whether every stream (one settings object, no mean normalisation) keeps exactly the
+    2 * d statics before its next frame's deltas and finishes n frames with its new statics."""
+    cfg = streams[0].cfg
+    d = cfg.delta_frames
+    if cfg.cmn_ms or not d or not n:
+        return False
+    return all(fs.cfg is cfg and fs._hist_start == fs._emitted - d >= 0 and len(fs._hist) == 2 * d
+               and fs._static_done - d - fs._emitted == n for fs in streams)
+
+
+def _deltas_of(around: np.ndarray, n_rows: int, d: int, dim: int) -> np.ndarray:
+    """(S, n_rows + 2d, 14) statics around each stream's new frames -> (S, n_rows, dim)
+    float32 feature rows: ``_deltas_upto``'s arithmetic on every stream at once."""
+    def at(offset):
+        return around[:, d + offset:d + offset + n_rows]
+
+    num = np.zeros((len(around), n_rows, N_STATIC))
+    for n in range(1, d + 1):
+        num += n * (at(n) - at(-n))
+    delta = num / (2.0 * sum(n * n for n in range(1, d + 1)))
+    res = np.empty((len(around), n_rows, dim), np.float32)
+    res[:, :, :N_STATIC] = at(0)
+    res[:, :, N_STATIC:] = delta
+    return res
 
 
 def fill_mel_gap(log_mel: np.ndarray, lo: int, hi: int) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import weakref
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
-from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, push_static_many, push_windows_many
+from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, _deltas_of, push_static_many, push_windows_many
 from .model import VisemeModel, load_model
 from .timeline import (_QUEUE_HOPS, DB_PER_LOG, REST_CLASS, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence,
                        TimelineConfig, VoiceLevel, silence_level, voice_heard)
@@ -187,6 +188,10 @@ class LipSync:
     model is saved as where it came from and loaded again, and the copy goes on exactly as the
     original would."""
 
+    # The bank holding the stream's state between rounds (push_many_blocks), and its row there.
+    _bank: "_Bank | None" = None
+    _bank_row = 0
+
     def __init__(self, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",
                  model: VisemeModel | str | Path | None = None, timeline: TimelineConfig = _DEFAULT_TIMELINE):
         if fps not in SUPPORTED_FPS:
@@ -244,13 +249,20 @@ class LipSync:
         """Whether the stream pickles: not when it resamples its input (soxr's state does not)."""
         return self._same_rate
 
+    def _leave_bank(self) -> None:
+        """Takes the stream's state back from its bank, before anything reads it."""
+        if self._bank is not None:
+            self._bank.release([self])
+
     def __getstate__(self) -> dict:
+        self._leave_bank()
         if not self.can_pickle:
             raise TypeError(f"a stream resampling its {self.sample_rate} Hz input cannot be copied "
                             "(the resampler's state does not pickle)")
         state = self.__dict__.copy()
         state["model"] = self.model.path     # loaded again where the copy lands (load_model)
         del state["_round_key"]
+        state.pop("_bank", None), state.pop("_bank_row", None)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -278,6 +290,7 @@ class LipSync:
 
     def reset(self) -> None:
         """Forget the stream: the next push starts a new one at time 0."""
+        self._leave_bank()
         self._resampler.reset()
         self._features.reset()
         self._voice.reset()
@@ -610,6 +623,7 @@ class LipSync:
 
     def windows_for(self, samples: np.ndarray) -> np.ndarray:
         """Audio -> the analysis windows it completes (a batcher computes their features)."""
+        self._leave_bank()
         if self._finished:
             raise RuntimeError("stream was flushed; call reset() to start a new one")
         x = as_samples(samples)
@@ -626,6 +640,7 @@ class LipSync:
 
     def frames_from(self, feats: np.ndarray, probs: np.ndarray | None = None) -> FrameBlock:
         """Second half of a push: model output (run here unless given) -> final frames."""
+        self._leave_bank()
         self._finalize_hops(*self._model_step(feats, probs), final=False)
         return self._emit_frames(None)
 
@@ -633,6 +648,7 @@ class LipSync:
         return self.frames_from(self.features_for(samples))
 
     def flush_block(self) -> FrameBlock:
+        self._leave_bank()
         if self._finished:
             return FrameBlock.empty(self._frames_out)
         tail = self._resampler.push(np.zeros(0, np.float32), last=True)
@@ -668,6 +684,7 @@ class LipSync:
 
     @property
     def duration_ms(self) -> float:
+        self._leave_bank()
         return self._samples_in * 1000.0 / self.sample_rate
 
 
@@ -741,7 +758,7 @@ def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
             # 2 or 6 hops among 4-hop ones then cost one short call, not every row's call cut short.
             steps = max(sorted(set(left)), key=lambda n: n * sum(k >= n for k in left))
         run = [a for a, k in zip(active, left) if k >= steps]
-        x = np.stack([rows[a[0]][0][a[1]:a[1] + steps] for a in run])
+        x = np.array([rows[a[0]][0][a[1]:a[1] + steps] for a in run])
         probs, (h, c) = model.run(x, (np.concatenate([a[2] for a in run], axis=1),
                                       np.concatenate([a[3] for a in run], axis=1)))
         still = [a for a, k in zip(active, left) if k < steps]
@@ -778,7 +795,7 @@ def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[
     own functions (:meth:`VoiceLevel.push_many`, :func:`silence_level`, :func:`_level_gain`),
     so every stream gets exactly its own call's values and state."""
     ls0 = streams[0]
-    frames = np.stack(feats)                                                                # (S, n, dim)
+    frames = np.array(feats)                                                                # (S, n, dim)
     energy = frames[:, :, LOG_ENERGY_INDEX].astype(np.float64)                              # (S, n)
     peak, floor = VoiceLevel.push_many([ls._voice for ls in streams], energy)
     silent = energy < silence_level(peak, floor, ls0.timeline)
@@ -815,7 +832,7 @@ def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarra
     for (m, _, _), idx in groups.items():
         if len(idx) < _MANY_STREAMS:
             continue
-        x = np.stack([streams[i][1] for i in idx])                        # (S, m) float32
+        x = np.array([streams[i][1] for i in idx])                        # (S, m) float32
         if not np.isfinite(x).all():
             continue                                                      # each says which of them is bad
         views = push_windows_many([streams[i][0]._features for i in idx], x)
@@ -841,7 +858,7 @@ def _pieces_many(streams: list["LipSync"], reads: list) -> list[list[tuple[np.nd
     for (n, reset), idx in groups.items():
         if len(idx) < _MANY_STREAMS:
             continue
-        silent = np.stack([reads[i][1] for i in idx])                      # (S, n)
+        silent = np.array([reads[i][1] for i in idx])                      # (S, n)
         run = np.array([streams[i]._quiet_run for i in idx], dtype=np.int64)
         cuts = np.array([REFRESH_HOPS - streams[i]._since_reset < n for i in idx])   # a refresh falls here
         for j in range(n):
@@ -886,29 +903,67 @@ def push_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[list[Frame]]:
 
 def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameBlock]:
     """:func:`push_many` as array blocks, one per stream (what its ``push_block`` would give):
-    the server encodes its events from these without making a Frame per frame."""
-    windows = _windows_many(streams)
+    the server encodes its events from these without making a Frame per frame.
+
+    Streams in the steady state of a live push keep their state in a bank between rounds
+    (:class:`_Bank`), so a round of them is array operations with no step per stream; the
+    others, and a banked stream whose push is not the bank's, take the stages one by one."""
+    out: list[FrameBlock | None] = [None] * len(streams)
+    staged = list(range(len(streams)))
+    pre: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
+    banks: dict[int, tuple[_Bank, list[int]]] = {}
+    for i, (ls, _) in enumerate(streams):
+        if ls._bank is not None:
+            banks.setdefault(id(ls._bank), (ls._bank, []))[1].append(i)
+    if banks:
+        inside = set()
+        for bank, idx in banks.values():
+            inside.update(idx)
+            bank.round(streams, idx, out, pre)
+        staged = [i for i in staged if i not in inside or out[i] is None]
+    if staged:
+        sub = [streams[i] for i in staged]
+        for i, b in zip(staged, _push_staged(sub, {k: pre[i] for k, i in enumerate(staged) if i in pre})):
+            out[i] = b
+        _join_banks(sub)
+    return out
+
+
+def _push_staged(streams: list[tuple["LipSync", np.ndarray]],
+                 pre: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]]) -> list[FrameBlock]:
+    """The round's stages one by one over their streams; ``pre``: streams whose features and
+    level a bank already read this push (index -> (features, the level read))."""
+    todo = [i for i in range(len(streams)) if i not in pre]
+    sub = [streams[i] for i in todo]
+    windows = _windows_many(sub)
     # One feature computation for every stream's new windows (rows are independent).
     feats: list[np.ndarray] = [np.zeros((0, 0))] * len(streams)
     by_config: dict[object, list[int]] = {}
-    for i, (ls, _) in enumerate(streams):
-        by_config.setdefault(id(ls.features_cfg), []).append(i)
+    for j, (ls, _) in enumerate(sub):
+        by_config.setdefault(id(ls.features_cfg), []).append(j)
     for idx in by_config.values():
-        fs = streams[idx[0]][0]._features
-        static = fs.static_features(np.concatenate([windows[i] for i in idx]))
+        fs = sub[idx[0]][0]._features
+        static = fs.static_features(np.concatenate([windows[j] for j in idx]))
         parts, start = [], 0
-        for i in idx:
-            n = len(windows[i])
+        for j in idx:
+            n = len(windows[j])
             parts.append(static[start:start + n])
             start += n
+        n = len(windows[idx[0]])
+        stacked = static.reshape(len(idx), n, -1) if n and len(static) == n * len(idx) and all(
+            len(p) == n for p in parts) else None
         # Their deltas too: one pass over the rows of every stream with as many new frames.
-        for i, f in zip(idx, push_static_many([streams[i][0]._features for i in idx], parts)):
-            feats[i] = f
+        for j, f in zip(idx, push_static_many([sub[j][0]._features for j in idx], parts, stacked)):
+            feats[todo[j]] = f
+    reads: list = [None] * len(streams)
+    for i, r in zip(todo, _read_levels([ls for ls, _ in sub], [feats[i] for i in todo])):
+        reads[i] = r
+    for i, (f, r) in pre.items():
+        feats[i], reads[i] = f, r
     out: list[FrameBlock | None] = [None] * len(streams)
     by_model: dict[int, list[int]] = {}
     for i, (ls, _) in enumerate(streams):
         by_model.setdefault(id(ls.model), []).append(i)
-    reads = _read_levels([ls for ls, _ in streams], feats)
     cut = _pieces_many([ls for ls, _ in streams], reads)
     for idx in by_model.values():
         # Every stream's pieces (cut at its pauses) are rows of one batched run.
@@ -955,6 +1010,37 @@ def _frames_from_many(items: list[tuple["LipSync", np.ndarray, np.ndarray]]) -> 
     return out
 
 
+def _decide_rows(ls0: "LipSync", P: np.ndarray, silent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`LipSync._model_step`'s decision on (S, n, joint) model outputs of streams with
+    ``ls0``'s settings and their (S, n) silence -> (canonical probabilities (S, n, 12) float32,
+    mouth-set labels (S, n)). matmul over a stack runs the product slice by slice (bit-equal
+    to one stream's)."""
+    canon = np.matmul(P, ls0._to_canon)
+    set_probs = canon if ls0._set_is_canon else np.matmul(P, ls0._to_set)
+    canon = canon.astype(np.float32)
+    if ls0._closed_gain != 1.0:
+        set_probs[:, :, ls0._closed_index] *= ls0._closed_gain
+    labels = set_probs.argmax(axis=2)                                    # (S, n)
+    if ls0.timeline.rest_on_silence:
+        labels[silent] = REST_CLASS
+    return canon, labels
+
+
+def _openings_rows(ls0: "LipSync", lv: np.ndarray, peak: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`LipSync._intensity_few` over every stream: (S, k, 2) float64 (log-energy, room
+    floor) of final hops and (S,) recent peaks in dB -> ((S, k) mouth openings, the new peaks):
+    the peak's decay a hop at a time, then the opening."""
+    S, k = lv.shape[:2]
+    db, floor = lv[:, :, 0] * DB_PER_LOG, lv[:, :, 1] * DB_PER_LOG
+    decay = PEAK_DECAY_DB_PER_S * ls0.features_cfg.hop_ms / 1000.0
+    peaks = np.empty((S, k))
+    for i in range(k):
+        q = peak - decay
+        peak = np.where(q > db[:, i], q, db[:, i])
+        peaks[:, i] = peak
+    return _mouth_opening(db, peaks, floor), peak
+
+
 def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
     """:meth:`LipSync._model_step` then :meth:`LipSync._finalize_hops` (not final) of streams
     that share their settings, each with n new model outputs, n hops to decide and L0 hops
@@ -970,19 +1056,11 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
         levels.append(ls._level[:n])
         silent.append(ls._silent[:n])
         del ls._level[:n], ls._silent[:n]
-    P = np.stack(probs)                                                  # (S, n, joint)
-    canon = np.matmul(P, ls0._to_canon)
-    set_probs = canon if ls0._set_is_canon else np.matmul(P, ls0._to_set)
-    canon = canon.astype(np.float32)
-    if ls0._closed_gain != 1.0:
-        set_probs[:, :, ls0._closed_index] *= ls0._closed_gain
-    labels = set_probs.argmax(axis=2)                                    # (S, n)
-    if ls0.timeline.rest_on_silence:
-        labels[np.array(silent, dtype=bool)] = REST_CLASS
+    canon, labels = _decide_rows(ls0, np.array(probs), np.array(silent, dtype=bool))
     # _finalize_hops: the noise filter, then the mouth opening of the hops it made final.
     decided = NoiseFilter.push_many([ls._filter for ls in streams], labels)     # (S, k)
     S, k = decided.shape
-    before = np.stack([ls._hop_probs[0] for ls in streams])              # (S, L0', classes)
+    before = np.array([ls._hop_probs[0] for ls in streams])              # (S, L0', classes)
     probs_all = np.concatenate([before, canon], axis=1)
     rows = [ls._hop_level + lv for ls, lv in zip(streams, levels)]
     if not k:
@@ -990,22 +1068,324 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
             ls._hop_probs = [probs_all[s]]
             ls._hop_level = rows[s]
         return
-    # _intensity_few over every stream: the peak's decay a hop at a time, then the opening.
-    lv = np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2)
-    db, floor = lv[:, :, 0] * DB_PER_LOG, lv[:, :, 1] * DB_PER_LOG
-    decay = PEAK_DECAY_DB_PER_S * ls0.features_cfg.hop_ms / 1000.0
-    peak = np.array([ls._peak_db for ls in streams], dtype=np.float64)
-    peaks = np.empty((S, k))
-    for i in range(k):
-        q = peak - decay
-        peak = np.where(q > db[:, i], q, db[:, i])
-        peaks[:, i] = peak
-    opening = _mouth_opening(db, peaks, floor)
+    opening, peak = _openings_rows(ls0, np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2),
+                                   np.array([ls._peak_db for ls in streams], dtype=np.float64))
     for s, (ls, pk) in enumerate(zip(streams, peak.tolist())):
         ls._peak_db = pk
         ls._hop_probs = [probs_all[s, k:]]
         ls._hop_level = rows[s][k:]
         ls._append_final(decided[s], probs_all[s, :k], opening[s])
+
+
+# Final hops a bank keeps per stream for the frames still to show (a frame at 12 fps spans 8.3
+# hops; a round makes a few final).
+_BANK_FINAL_HOPS = 16
+# The banks of this process by their streams' settings and steady state: one is found again
+# while any stream holds it.
+_BANKS: "weakref.WeakValueDictionary[tuple, _Bank]" = weakref.WeakValueDictionary()
+# A bank's arrays with a row per stream, and the axis the rows are on.
+_BANK_ROWS = (("buf", 0), ("prev", 0), ("hist", 0), ("vhist", 0), ("level", 0), ("silent", 0), ("quiet", 0),
+              ("since", 0), ("steps", 0), ("count", 0), ("h", 1), ("c", 1), ("hop_probs", 0), ("hop_level", 0),
+              ("pend", 0), ("cur", 0), ("peak", 0), ("hops_final", 0), ("frames_out", 0), ("fin_labels", 0),
+              ("fin_probs", 0), ("fin_intensity", 0))
+
+
+def _bank_key(ls: "LipSync", x) -> tuple | None:
+    """The bank a stream joins after its push of ``x``, when it is in the steady state of a live
+    push at the model's rate (past its first hops, its deltas and noise filter filled, no hold
+    pass, nothing to resample); None when it takes the stages one by one."""
+    fs = ls._features
+    d = fs.cfg.delta_frames
+    if (ls._round_key is None or ls._bank is not None or type(x) is not np.ndarray or x.dtype != np.float32
+            or x.ndim != 1 or not len(x) or not ls._same_rate or ls._finished or fs.finished or fs.cfg.cmn_ms
+            or not d or ls._hold.hold > 1 or not ls.timeline.noise_filter or ls._peak_db is None
+            or ls._steps < ls.model.info.delay_hops or len(ls._hop_probs) != 1
+            or len(ls._hop_level) != len(ls._hop_probs[0]) or len(ls._level) != len(ls._silent)
+            or len(ls._final_labels) > _BANK_FINAL_HOPS or ls._final_start + len(ls._final_labels) != ls._hops_final
+            or fs._hist_start != fs._emitted - d or fs._emitted < d or len(fs._hist) != 2 * d
+            or fs._static_done - d != fs._emitted):
+        return None
+    n = (len(fs._buf) + len(x) - fs.cfg.win) // fs.cfg.hop + 1
+    if n <= 0 or n + len(ls._filter._pending) > _QUEUE_HOPS:
+        return None
+    return (ls._round_key, len(x), len(fs._buf), len(ls._level), len(ls._filter._pending), len(ls._hop_probs[0]))
+
+
+def _join_banks(streams: list[tuple["LipSync", np.ndarray]]) -> None:
+    """After a round taken stage by stage: streams now in a steady state join the bank of their
+    key, or found one when at least _MANY_STREAMS share it."""
+    if not _batches_as_arrays(LipSync):
+        return
+    joining: dict[tuple, list["LipSync"]] = {}
+    for ls, x in streams:
+        key = _bank_key(ls, x)
+        if key is not None:
+            joining.setdefault(key, []).append(ls)
+    for key, members in joining.items():
+        bank = _BANKS.get(key)
+        if bank is not None and bank.members:
+            bank.add(members)
+        elif len(members) >= _MANY_STREAMS:
+            _BANKS[key] = _Bank(key, members)
+
+
+class _Bank:
+    """Streams in the steady state of a live push (the same settings, pushes of m samples, the
+    same queue lengths), their state as arrays with a row per stream between rounds: a round of
+    them is the array stages' operations once, with no step per stream but the output blocks,
+    so each gets exactly what its own pushes give. A stream's own fields are stale while it is
+    here; anything that reads them first lets it go (:meth:`release`), writing them back."""
+
+    def __init__(self, key: tuple, members: list["LipSync"]):
+        ls0 = members[0]
+        self.key, self.ls0, self.m = key, ls0, key[1]
+        cfg = ls0.features_cfg
+        self.n = (key[2] + self.m - cfg.win) // cfg.hop + 1          # hops a push finishes
+        # Per-push steps of the counters in `count`: FeatureStream's samples, statics done, frames
+        # emitted, first kept static; VoiceLevel's hops seen; LipSync's samples in and at the model rate.
+        self.count_step = np.array([self.m, self.n, self.n, self.n, self.n, self.m, self.m], np.int64)
+        self.members: list[LipSync] = []
+        for name, _ in _BANK_ROWS:
+            setattr(self, name, None)
+        self.add(members)
+
+    # --- members ---------------------------------------------------------------------------
+
+    def add(self, members: list["LipSync"]) -> None:
+        """Gathers the streams' state into new rows."""
+        S, Q = len(members), _BANK_FINAL_HOPS
+        fss = [ls._features for ls in members]
+        fin_labels = np.zeros((S, Q), np.int64)
+        fin_probs = np.zeros((S, Q, len(CANONICAL)), np.float32)
+        fin_intensity = np.zeros((S, Q), np.float32)
+        for r, ls in enumerate(members):
+            k = len(ls._final_labels)
+            if k:
+                fin_labels[r, Q - k:], fin_probs[r, Q - k:] = ls._final_labels, ls._final_probs
+                fin_intensity[r, Q - k:] = ls._final_intensity
+        rows = dict(
+            buf=np.array([fs._buf for fs in fss]), prev=np.array([fs._prev for fs in fss], np.float64),
+            hist=np.array([fs._hist for fs in fss]), vhist=np.array([ls._voice._history() for ls in members]),
+            level=np.array([ls._level for ls in members], np.float64).reshape(S, -1, 2),
+            silent=np.array([ls._silent for ls in members], bool).reshape(S, -1),
+            quiet=np.array([ls._quiet_run for ls in members], np.int64),
+            since=np.array([ls._since_reset for ls in members], np.int64),
+            steps=np.array([ls._steps for ls in members], np.int64),
+            count=np.array([(fs._samples_in, fs._static_done, fs._emitted, fs._hist_start, ls._voice._seen,
+                             ls._samples_in, ls._samples_model) for fs, ls in zip(fss, members)], np.int64),
+            h=np.concatenate([ls._state[0] for ls in members], axis=1),
+            c=np.concatenate([ls._state[1] for ls in members], axis=1),
+            hop_probs=np.array([ls._hop_probs[0] for ls in members]),
+            hop_level=np.array([ls._hop_level for ls in members], np.float64).reshape(S, -1, 2),
+            pend=np.array([ls._filter._pending for ls in members], np.int64).reshape(S, -1),
+            cur=np.array([ls._filter._current for ls in members], np.int64),
+            peak=np.array([ls._peak_db for ls in members], np.float64),
+            hops_final=np.array([ls._hops_final for ls in members], np.int64),
+            frames_out=np.array([ls._frames_out for ls in members], np.int64),
+            fin_labels=fin_labels, fin_probs=fin_probs, fin_intensity=fin_intensity)
+        for name, axis in _BANK_ROWS:
+            have = getattr(self, name)
+            setattr(self, name, rows[name] if have is None or not self.members
+                    else np.concatenate([have, rows[name]], axis=axis))
+        for ls in members:
+            ls._bank, ls._bank_row = self, len(self.members)
+            self.members.append(ls)
+
+    def release(self, members: list["LipSync"]) -> None:
+        """Writes the streams' state back to them and drops their rows."""
+        gone = set()
+        for ls in members:
+            if ls._bank is self:
+                self._write_back(ls._bank_row, ls)
+                gone.add(ls._bank_row)
+        if not gone:
+            return
+        keep = np.array([r for r in range(len(self.members)) if r not in gone], np.int64)
+        self._keep(keep)
+
+    def _keep(self, keep: np.ndarray) -> None:
+        """Keeps only the rows ``keep`` (in order), renumbering their streams."""
+        for name, axis in _BANK_ROWS:
+            setattr(self, name, np.take(getattr(self, name), keep, axis=axis))
+        self.members = [self.members[r] for r in keep.tolist()]
+        for r, ls in enumerate(self.members):
+            ls._bank_row = r
+
+    def _write_back(self, r: int, ls: "LipSync") -> None:
+        """Row r's state into its stream's own fields, as its own pushes would have left them."""
+        fs, v, Q = ls._features, ls._voice, _BANK_FINAL_HOPS
+        (fs._samples_in, fs._static_done, fs._emitted, fs._hist_start, v._seen,
+         ls._samples_in, ls._samples_model) = self.count[r].tolist()
+        fs._buf, fs._prev, fs._hist = self.buf[r].copy(), float(self.prev[r]), self.hist[r].copy()
+        v._hist, v._recent, v._queues_current = self.vhist[r].copy(), [], False
+        ls._level, ls._silent = self.level[r].tolist(), self.silent[r].tolist()
+        ls._quiet_run, ls._since_reset, ls._steps = int(self.quiet[r]), int(self.since[r]), int(self.steps[r])
+        ls._state = (self.h[:, r:r + 1].copy(), self.c[:, r:r + 1].copy())
+        ls._hop_probs, ls._hop_level = [self.hop_probs[r].copy()], self.hop_level[r].tolist()
+        ls._filter._pending, ls._filter._current = self.pend[r].tolist(), int(self.cur[r])
+        ls._peak_db = float(self.peak[r])
+        hops_final, frames_out = int(self.hops_final[r]), int(self.frames_out[r])
+        ls._hops_final, ls._frames_out = hops_final, frames_out
+        # The hops later frames can still show (what _emit_frames keeps), at most the bank's.
+        start = max(hops_final - Q, min(int(ls._hop_of(frames_out)), hops_final))
+        k = hops_final - start
+        ls._final_start = start
+        ls._final_labels = self.fin_labels[r, Q - k:].copy()
+        ls._final_probs = self.fin_probs[r, Q - k:].copy()
+        ls._final_intensity = self.fin_intensity[r, Q - k:].copy()
+        ls._bank = None
+
+    # --- a round ---------------------------------------------------------------------------
+
+    def round(self, streams: list[tuple["LipSync", np.ndarray]], idx: list[int], out: list,
+              pre: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]]) -> None:
+        """The push of the round's streams ``idx`` that are this bank's: fills ``out[i]`` for
+        those it finishes. A stream absent from the round, or whose push is not m float32
+        samples, is let go first (it takes the stages one by one); one whose push cuts its LSTM
+        state (a pause, a refresh) is let go after its features and level, given in ``pre``."""
+        m = self.m
+        here: dict[int, int] = {}
+        for i in idx:
+            x = streams[i][1]
+            if type(x) is np.ndarray and x.dtype == np.float32 and x.ndim == 1 and len(x) == m:
+                here[streams[i][0]._bank_row] = i
+        if len(here) < len(self.members):
+            self.release([ls for r, ls in enumerate(self.members) if r not in here])
+            here = {streams[i][0]._bank_row: i for i in here.values()}
+        if len(here) < _MANY_STREAMS:
+            self.release(list(self.members))
+            return
+        order = [here[r] for r in range(len(self.members))]           # round index of each row
+        x = np.array([streams[i][1] for i in order])                    # (S, m) float32
+        bad = ~np.isfinite(x).all(axis=1)
+        if bad.any():                                                   # each says what is wrong
+            self.release([self.members[r] for r in np.flatnonzero(bad).tolist()])
+            order = [i for i, b in zip(order, bad.tolist()) if not b]
+            x = x[~bad]
+            if len(order) < _MANY_STREAMS:
+                self.release(list(self.members))
+                return
+        feats, lifted, silent = self._front(x)
+        n = self.n
+        # _pieces_many's count of each stream's quiet run, a hop at a time.
+        run = self.quiet
+        cuts = REFRESH_HOPS - self.since < n
+        for j in range(n):
+            cuts |= run == self.ls0._reset_hops
+            run = np.where(silent[:, j], run + 1, 0)
+        if cuts.any():
+            cut_rows = np.flatnonzero(cuts).tolist()
+            for r in cut_rows:
+                pre[order[r]] = (feats[r], (lifted[r], silent[r]))
+            self.release([self.members[r] for r in cut_rows])
+            keep = ~cuts
+            order = [i for i, c in zip(order, cuts.tolist()) if not c]
+            feats, lifted, silent, run = feats[keep], lifted[keep], silent[keep], run[keep]
+            if not order:
+                return
+        self.quiet = run
+        self.since = self.since + n
+        for ls, f in zip(self.members, lifted):
+            ls._warm_parts.append(f)
+            ls._warm_len += n
+            if ls._warm_len >= 4 * WARMUP_HOPS:
+                ls._warm_tail()
+        for i, b in zip(order, self._back(lifted)):
+            out[i] = b
+
+    def _front(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(S, m) float32 samples -> (features (S, n, dim), the model's input (S, n, dim), silence
+        (S, n)): push_windows_many, the features, push_static_many and _read_level_many on the rows."""
+        ls0, S, n = self.ls0, len(x), self.n
+        cfg, tl = ls0.features_cfg, ls0.timeline
+        kept = self.buf.shape[1]
+        buf = np.empty((S, kept + self.m))
+        buf[:, :kept] = self.buf
+        emph = buf[:, kept:]
+        emph[:, 0] = x[:, 0].astype(np.float64) - cfg.preemphasis * self.prev
+        np.multiply(x[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
+        np.subtract(x[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
+        self.prev = x[:, -1].astype(np.float64)
+        windows = np.ndarray((S, n, cfg.win), np.float64, buf, 0, (buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize))
+        self.buf = buf[:, n * cfg.hop:]
+        static = ls0._features.static_features(windows.reshape(S * n, cfg.win)).reshape(S, n, -1)
+        around = np.concatenate([self.hist, static], axis=1)
+        self.hist = around[:, n:]
+        feats = _deltas_of(around, n, cfg.delta_frames, cfg.dim)
+        self.count = self.count + self.count_step
+        # The voice's and the room's level, the silence, and the level the model is given.
+        energy = feats[:, :, LOG_ENERGY_INDEX].astype(np.float64)
+        peak, floor, history = VoiceLevel.window_peaks(self.vhist, energy)
+        self.vhist = history[:, n:]
+        silent = energy < silence_level(peak, floor, tl)
+        self.level = np.concatenate([self.level, np.stack([energy, floor], axis=2)], axis=1)
+        self.silent = np.concatenate([self.silent, silent], axis=1)
+        lifted = feats
+        if tl.match_voice_level:
+            gains = _level_gain(peak, floor, cfg)
+            lift = np.count_nonzero(gains, axis=1) > 0
+            if lift.any():
+                moved = _add_level_gain(feats.reshape(-1, feats.shape[2]), gains.reshape(-1), cfg).reshape(feats.shape)
+                lifted = np.where(lift[:, None, None], moved, feats)
+        return feats, lifted, silent
+
+    def _back(self, lifted: np.ndarray) -> list[FrameBlock]:
+        """The model's input (S, n, dim) -> each row's frame block: the LSTM from the rows'
+        states, _finish_many's steps, then _emit_frames."""
+        ls0, n, Q = self.ls0, self.n, _BANK_FINAL_HOPS
+        probs, (self.h, self.c) = ls0.model.run(lifted, (self.h, self.c))
+        self.steps = self.steps + n
+        new_level, new_silent = self.level[:, :n], self.silent[:, :n]
+        self.level, self.silent = self.level[:, n:], self.silent[:, n:]
+        canon, labels = _decide_rows(ls0, probs, new_silent)
+        decided, self.cur, self.pend = NoiseFilter.decide_rows(ls0._filter.cfg, ls0._filter.closed_index,
+                                                               self.pend, labels, self.cur)
+        k = decided.shape[1]
+        probs_all = np.concatenate([self.hop_probs, canon], axis=1)
+        level_all = np.concatenate([self.hop_level, new_level], axis=1)
+        self.hop_probs, self.hop_level = probs_all[:, k:], level_all[:, k:]
+        if k:
+            opening, self.peak = _openings_rows(ls0, level_all[:, :k], self.peak)
+            self.fin_labels = np.concatenate([self.fin_labels[:, k:], decided], axis=1)
+            self.fin_probs = np.concatenate([self.fin_probs[:, k:], probs_all[:, :k]], axis=1)
+            self.fin_intensity = np.concatenate([self.fin_intensity[:, k:], opening], axis=1)
+            self.hops_final = self.hops_final + k
+        return self._emit()
+
+    def _emit(self) -> list[FrameBlock]:
+        """_emit_frames on every row: the frames whose hop is now final (the same float64
+        arithmetic on arrays), read from the rows' last final hops."""
+        fps, hop_ms, Q = self.ls0.fps, self.ls0.features_cfg.hop_ms, _BANK_FINAL_HOPS
+        hf, k0 = self.hops_final, self.frames_out
+        k_end = np.maximum(k0, np.ceil(hf * hop_ms * fps / 1000 - 0.5).astype(np.int64))
+        while True:
+            back = (k_end > k0) & (((k_end - 1) + 0.5) * 1000.0 / fps // hop_ms >= hf)
+            if not back.any():
+                break
+            k_end = k_end - back
+        while True:
+            on = (k_end + 0.5) * 1000.0 / fps // hop_ms < hf
+            if not on.any():
+                break
+            k_end = k_end + on
+        count = k_end - k0
+        self.frames_out = k_end
+        starts = k0.tolist()
+        total = int(count.sum())
+        if not total:
+            return [FrameBlock.empty(k) for k in starts]
+        row = np.repeat(np.arange(len(k0)), count)
+        first = np.cumsum(count) - count
+        k = k0[row] + (np.arange(total) - first[row])
+        rel = np.minimum(((k + 0.5) * 1000.0 / fps // hop_ms).astype(np.int64), hf[row] - 1) - (hf[row] - Q)
+        labels, probs, intensity = self.fin_labels[row, rel], self.fin_probs[row, rel], self.fin_intensity[row, rel]
+        ends = np.cumsum(count).tolist()
+        out, a = [], 0
+        for k0_s, b in zip(starts, ends):
+            out.append(FrameBlock(k0_s, labels[a:b], probs[a:b], intensity[a:b]))
+            a = b
+        return out
+
 
 
 def track_samples(samples: np.ndarray, sample_rate: int = 16000, fps: int = 24, mouth_set: str = "canonical",

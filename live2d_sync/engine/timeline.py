@@ -184,9 +184,21 @@ class VoiceLevel:
         -> (peak (S, n), floor (S, n)), the values and state each one's own call gives (only
         comparisons). The (S, w - 1 + n) history is reduced once over the part every new hop's
         window shares (window_extremes' block passes cost far more on many short rows)."""
-        w = levels[0].window_hops
+        peak, floor, x = VoiceLevel.window_peaks(np.array([v._history() for v in levels]), log_energy)
+        n = log_energy.shape[1]
+        for v, row in zip(levels, x):
+            v._hist = row[n:]
+            v._seen += n
+            v._queues_current = False
+        return peak, floor
+
+    @staticmethod
+    def window_peaks(history: np.ndarray, log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`push_many` on arrays: (S, w - 1) histories and (S, n) new hops -> (peak (S, n),
+        floor (S, n), the (S, w - 1 + n) history with them; its last w - 1 columns are the next)."""
         S, n = log_energy.shape
-        x = np.concatenate([np.stack([v._history() for v in levels]), log_energy], axis=1)
+        w = history.shape[1] + 1
+        x = np.concatenate([history, log_energy], axis=1)
         # The window of new hop j is x[:, j:j + w]: all n share x[:, n - 1:w]; the rest is a
         # running max (min) from the left edge's side and from the right's.
         core_hi, core_lo = np.fmax.reduce(x[:, n - 1:w], axis=1), np.fmin.reduce(x[:, n - 1:w], axis=1)
@@ -203,11 +215,7 @@ class VoiceLevel:
                 if j < n - 1:
                     hi, lo = np.fmax(hi, lh[:, j]), np.fmin(lo, ll[:, j])
                 peak[:, j], floor[:, j] = hi, lo
-        for v, row in zip(levels, x):
-            v._hist = row[n:]
-            v._seen += n
-            v._queues_current = False
-        return peak, floor
+        return peak, floor, x
 
     def __call__(self, log_energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n,) log-energy -> (peak (n,), floor (n,))."""
@@ -336,11 +344,22 @@ class NoiseFilter:
         (S, n) ``labels`` -> (S, k) labels made final, the values and state each one's own
         :meth:`push` gives: :meth:`_decide_loop`'s steps a hop at a time over every filter."""
         f0, S = filters[0], len(filters)
-        cfg, ci = f0.cfg, f0.closed_index
-        pend = np.concatenate([np.array([f._pending for f in filters], dtype=np.int64).reshape(S, -1), labels], axis=1)
+        pend = np.array([f._pending for f in filters], dtype=np.int64).reshape(S, -1)
+        out, cur, rest = NoiseFilter.decide_rows(f0.cfg, f0.closed_index, pend, labels,
+                                                 np.array([f._current for f in filters], dtype=np.int64))
+        for f, c, r in zip(filters, cur.tolist(), rest.tolist()):
+            f._current, f._pending = c, r
+        return out
+
+    @staticmethod
+    def decide_rows(cfg: TimelineConfig, ci: int, pending: np.ndarray, labels: np.ndarray, cur: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`push_many` on arrays: (S, L0) labels pending, (S, n) new ones and (S,) current
+        labels -> ((S, k) labels made final, the current labels, (S, L0 + n - k) still pending)."""
+        S = len(pending)
+        pend = np.concatenate([pending, labels], axis=1)
         L = pend.shape[1]
         k = max(0, L - cfg.filter_hops + 1)
-        cur = np.array([f._current for f in filters], dtype=np.int64)
         out = np.empty((S, k), np.int64)
         need, need_closed = max(cfg.filter_hops, 0), max(cfg.closed_filter_hops, 0)
         for i in range(k):
@@ -354,9 +373,7 @@ class NoiseFilter:
             met = np.where(head == ci, held[need_closed], held[need])
             cur = np.where((head != cur) & met, head, cur)
             out[:, i] = cur
-        for f, c, rest in zip(filters, cur.tolist(), pend[:, k:].tolist()):
-            f._current, f._pending = c, rest
-        return out
+        return out, cur, pend[:, k:]
 
     def flush(self) -> np.ndarray:
         if not self.cfg.noise_filter:
