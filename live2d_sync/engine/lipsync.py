@@ -1087,7 +1087,7 @@ _BANKS: "weakref.WeakValueDictionary[tuple, _Bank]" = weakref.WeakValueDictionar
 _BANK_ROWS = (("buf", 0), ("prev", 0), ("hist", 0), ("vhist", 0), ("level", 0), ("silent", 0), ("quiet", 0),
               ("since", 0), ("steps", 0), ("count", 0), ("h", 1), ("c", 1), ("hop_probs", 0), ("hop_level", 0),
               ("pend", 0), ("cur", 0), ("peak", 0), ("hops_final", 0), ("frames_out", 0), ("fin_labels", 0),
-              ("fin_probs", 0), ("fin_intensity", 0))
+              ("fin_probs", 0), ("fin_intensity", 0), ("warm", 0), ("warm_rounds", 0))
 
 
 def _bank_key(ls: "LipSync", x) -> tuple | None:
@@ -1144,6 +1144,9 @@ class _Bank:
         # Per-push steps of the counters in `count`: FeatureStream's samples, statics done, frames
         # emitted, first kept static; VoiceLevel's hops seen; LipSync's samples in and at the model rate.
         self.count_step = np.array([self.m, self.n, self.n, self.n, self.n, self.m, self.m], np.int64)
+        # The model inputs of the last `ring` pushes (at least WARMUP_HOPS hops), a ring with
+        # the next push's place at `pos`: a refresh's warm-up reads them once the stream leaves.
+        self.ring, self.pos = -(-WARMUP_HOPS // self.n), 0
         self.members: list[LipSync] = []
         for name, _ in _BANK_ROWS:
             setattr(self, name, None)
@@ -1182,7 +1185,9 @@ class _Bank:
             peak=np.array([ls._peak_db for ls in members], np.float64),
             hops_final=np.array([ls._hops_final for ls in members], np.int64),
             frames_out=np.array([ls._frames_out for ls in members], np.int64),
-            fin_labels=fin_labels, fin_probs=fin_probs, fin_intensity=fin_intensity)
+            fin_labels=fin_labels, fin_probs=fin_probs, fin_intensity=fin_intensity,
+            warm=np.zeros((S, self.ring, self.n, members[0].features_cfg.dim), np.float32),
+            warm_rounds=np.zeros(S, np.int64))
         for name, axis in _BANK_ROWS:
             have = getattr(self, name)
             setattr(self, name, rows[name] if have is None or not self.members
@@ -1233,6 +1238,19 @@ class _Bank:
         ls._final_labels = self.fin_labels[r, Q - k:].copy()
         ls._final_probs = self.fin_probs[r, Q - k:].copy()
         ls._final_intensity = self.fin_intensity[r, Q - k:].copy()
+        # The pushes' model inputs, after those the stream had when it joined (all of them
+        # once the ring has gone round: it holds the WARMUP_HOPS a refresh needs).
+        rounds = int(self.warm_rounds[r])
+        if rounds:
+            got = min(rounds, self.ring)
+            tail = self.warm[r, [(self.pos - got + j) % self.ring for j in range(got)]].reshape(got * self.n, -1)
+            if rounds > self.ring:
+                ls._warm_parts, ls._warm_len = [tail], len(tail)
+            else:
+                ls._warm_parts.append(tail)
+                ls._warm_len += len(tail)
+            if ls._warm_len >= 4 * WARMUP_HOPS:
+                ls._warm_tail()
         ls._bank = None
 
     # --- a round ---------------------------------------------------------------------------
@@ -1285,11 +1303,9 @@ class _Bank:
                 return
         self.quiet = run
         self.since = self.since + n
-        for ls, f in zip(self.members, lifted):
-            ls._warm_parts.append(f)
-            ls._warm_len += n
-            if ls._warm_len >= 4 * WARMUP_HOPS:
-                ls._warm_tail()
+        self.warm[:, self.pos] = lifted
+        self.pos = (self.pos + 1) % self.ring
+        self.warm_rounds = self.warm_rounds + 1
         for i, b in zip(order, self._back(lifted)):
             out[i] = b
 

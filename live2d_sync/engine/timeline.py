@@ -362,16 +362,19 @@ class NoiseFilter:
         k = max(0, L - cfg.filter_hops + 1)
         out = np.empty((S, k), np.int64)
         need, need_closed = max(cfg.filter_hops, 0), max(cfg.closed_filter_hops, 0)
+        # held[j][:, i]: the j hops from hop i all equal hop i's label, for every hop i < k at
+        # once; a need past the known hops is not met (the loop would count a shorter run).
+        head = pend[:, :k]
+        held, run = [np.ones((S, k), bool)], np.ones((S, k), bool)
+        for j in range(1, max(need, need_closed) + 1):
+            known = min(k, max(0, L - (j - 1)))          # hops i with i + j - 1 < L
+            step = np.zeros((S, k), bool)
+            step[:, :known] = pend[:, j - 1:j - 1 + known] == head[:, :known]
+            run = run & step
+            held.append(run)
+        met = np.where(head == ci, held[need_closed], held[need])
         for i in range(k):
-            head = pend[:, i]
-            # held[j]: the j hops from i all equal head; a need past the known hops is not met
-            # (the loop would count a shorter run).
-            held, run = [np.ones(S, bool)], np.ones(S, bool)
-            for j in range(1, max(need, need_closed) + 1):
-                run = run & (pend[:, i + j - 1] == head) if i + j - 1 < L else np.zeros(S, bool)
-                held.append(run)
-            met = np.where(head == ci, held[need_closed], held[need])
-            cur = np.where((head != cur) & met, head, cur)
+            cur = np.where((head[:, i] != cur) & met[:, i], head[:, i], cur)
             out[:, i] = cur
         return out, cur, pend[:, k:]
 
