@@ -262,7 +262,8 @@ class LipSync:
         state = self.__dict__.copy()
         state["model"] = self.model.path     # loaded again where the copy lands (load_model)
         del state["_round_key"]
-        state.pop("_bank", None), state.pop("_bank_row", None)
+        state.pop("_bank", None)      # the copy is in no bank
+        state.pop("_bank_row", None)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -1114,8 +1115,6 @@ def _bank_key(ls: "LipSync", x) -> tuple | None:
 def _join_banks(streams: list[tuple["LipSync", np.ndarray]]) -> None:
     """After a round taken stage by stage: streams now in a steady state join the bank of their
     key, or found one when at least _MANY_STREAMS share it."""
-    if not _batches_as_arrays(LipSync):
-        return
     joining: dict[tuple, list["LipSync"]] = {}
     for ls, x in streams:
         key = _bank_key(ls, x)
