@@ -476,7 +476,7 @@ def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray],
             fs._hist = row[n:]
             fs._emitted += n
             fs._hist_start += n
-        return list(_deltas_of(around, n, cfg.delta_frames, cfg.dim))
+        return list(deltas_around(around, n, cfg.delta_frames, cfg.dim))
     out: list[np.ndarray | None] = [None] * len(streams)
     groups: dict[tuple[int, int, int], list[tuple[int, np.ndarray]]] = {}
     for k, (fs, st) in enumerate(zip(streams, statics)):
@@ -486,7 +486,7 @@ def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray],
         else:
             groups.setdefault((got[1], fs.cfg.delta_frames, fs.cfg.dim), []).append((k, got[0]))
     for (n_rows, d, dim), items in groups.items():
-        res = _deltas_of(np.array([a for _, a in items]), n_rows, d, dim)
+        res = deltas_around(np.array([a for _, a in items]), n_rows, d, dim)
         for s, (k, _) in enumerate(items):
             out[k] = res[s]
     return out
@@ -503,7 +503,7 @@ def _all_steady(streams: list[FeatureStream], n: int) -> bool:
                and fs._static_done - d - fs._emitted == n for fs in streams)
 
 
-def _deltas_of(around: np.ndarray, n_rows: int, d: int, dim: int) -> np.ndarray:
+def deltas_around(around: np.ndarray, n_rows: int, d: int, dim: int) -> np.ndarray:
     """(S, n_rows + 2d, 14) statics around each stream's new frames -> (S, n_rows, dim)
     float32 feature rows: ``_deltas_upto``'s arithmetic on every stream at once."""
     def at(offset):

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
-from .features import LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, _deltas_of, push_static_many, push_windows_many
+from .features import (LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, deltas_around, push_static_many,
+                       push_windows_many)
 from .model import VisemeModel, load_model
 from .timeline import (_QUEUE_HOPS, DB_PER_LOG, REST_CLASS, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence,
                        TimelineConfig, VoiceLevel, silence_level, voice_heard)
@@ -1326,7 +1327,7 @@ class _Bank:
         static = ls0._features.static_features(windows.reshape(S * n, cfg.win)).reshape(S, n, -1)
         around = np.concatenate([self.hist, static], axis=1)
         self.hist = around[:, n:]
-        feats = _deltas_of(around, n, cfg.delta_frames, cfg.dim)
+        feats = deltas_around(around, n, cfg.delta_frames, cfg.dim)
         self.count = self.count + self.count_step
         # The voice's and the room's level, the silence, and the level the model is given.
         energy = feats[:, :, LOG_ENERGY_INDEX].astype(np.float64)
