@@ -755,13 +755,15 @@ def test_process_engine_refusal_and_disconnect(srv_process):
 
 def test_concurrent_streams_batched_exactly(srv, monkeypatch):
     """Streams pushed together in one engine round (batched LSTM steps, and a dozen of them on
-    arrays of every stream) each get exactly their export frames."""
+    arrays of every stream: the array stages, or a bank of steady streams) each get exactly
+    their export frames."""
     from live2d_sync.engine import lipsync
     rate, chunks = pcm16_chunks(CLIP)
     rate2, chunks2 = pcm16_chunks(CLIP2)
     together = []
-    real = lipsync._finish_many
+    real, real_bank = lipsync._finish_many, lipsync._Bank._back
     monkeypatch.setattr(lipsync, "_finish_many", lambda s, p: together.append(len(s)) or real(s, p))
+    monkeypatch.setattr(lipsync._Bank, "_back", lambda self, x: together.append(len(x)) or real_bank(self, x))
 
     async def go():
         return await asyncio.gather(*(publish(f"{srv.ws_url}/v1/stream?room=batch{i}",
