@@ -52,6 +52,16 @@ def new_stream(sample_rate: int, fps: float, mouth_set: str, model: str | None =
     return LipSync(sample_rate=sample_rate, fps=fps_arg, mouth_set=mouth_set, model=model)
 
 
+def _loop_stream(sample_rate: int, fps: float, mouth_set: str, model: str | None, any_rate: bool):
+    """:func:`new_stream` for the event loop, or None for a stream that would resample its input
+    (unless ``any_rate``): it cannot pickle, so it could never move to an engine process, and is
+    made there instead, once."""
+    from live2d_sync.engine.model import load_model
+    if not any_rate and load_model(model).info.features.sample_rate != sample_rate:
+        return None
+    return new_stream(sample_rate, fps, mouth_set, model)
+
+
 def _batched_push():
     try:
         from live2d_sync.engine import lipsync
@@ -445,8 +455,9 @@ class ProcessBackend:
         if child == ON_LOOP or (child is None and len(self._on_loop) < self.inline_streams
                                 and not any(c.streams for c in self._children)):
             # On a worker thread: a model's first stream loads its ONNX file.
-            s = await asyncio.get_running_loop().run_in_executor(None, new_stream, sample_rate, fps, mouth_set, model)
-            if child == ON_LOOP or s.can_pickle:   # one that cannot pickle could never move
+            s = await asyncio.get_running_loop().run_in_executor(None, _loop_stream, sample_rate, fps, mouth_set,
+                                                                 model, child == ON_LOOP)
+            if s is not None:
                 self._on_loop[sid] = s
                 self._home[sid] = (ON_LOOP, 0)
                 return RemoteStream(sid, sample_rate, float(s.lookahead_ms))

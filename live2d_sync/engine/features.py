@@ -383,6 +383,14 @@ class FeatureStream:
         self._hist_start += keep_from
         return around, n_final - lo - d
 
+    def steady(self, n: int = 0) -> bool:
+        """Past its first frames, without mean normalisation: keeps exactly the 2 * delta_frames
+        statics around its next frame, and n statics past them whose frames are due (what a
+        round's array ways read as one array)."""
+        d = self.cfg.delta_frames
+        return (not self.cfg.cmn_ms and d > 0 and self._hist_start == self._emitted - d >= 0
+                and len(self._hist) == 2 * d and self._static_done - d - self._emitted == n)
+
     def push(self, samples: np.ndarray) -> np.ndarray:
         """(n,) float32 at ``cfg.sample_rate`` -> (m, 28) float32 feature frames now final."""
         return self.push_static(self.static_features(self.push_windows(samples)))
@@ -410,9 +418,7 @@ class FeatureStream:
         self._prev = float(x[-1])
         self._buf = buf
         self._samples_in += len(x)
-        # Frames whose whole window is buffered: those ending at or before the buffer's end.
-        n_avail = self._static_done + max(0, (len(self._buf) - cfg.win) // cfg.hop + 1)
-        return self._windows_from_buffer(n_avail)
+        return self._windows_from_buffer(self._static_done + windows_completed(len(self._buf), 0, cfg))
 
     def push_static(self, static: np.ndarray) -> np.ndarray:
         """Second half of ``push``: the statics of those windows -> feature frames now final."""
@@ -433,28 +439,45 @@ class FeatureStream:
         return out
 
 
+def windows_completed(kept: int, m: int, cfg: FeatureConfig) -> int:
+    """Windows that ``kept`` buffered samples and ``m`` new ones complete: those ending at or
+    before the buffer's end."""
+    return max(0, (kept + m - cfg.win) // cfg.hop + 1)
+
+
+def buffer_rows(kept: np.ndarray, prev: np.ndarray, samples: np.ndarray, cfg: FeatureConfig
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+    """:meth:`FeatureStream.push_windows` on rows: (S, k) pre-emphasised samples kept, (S,)
+    last raw samples and (S, m) new float32 samples (m > 0) -> (the (S, k + m) buffer, its
+    (S, n, win) read-only windows, n); the same float64 pre-emphasis on each row as one
+    stream's call. A row's next buffer is ``buffer[:, n * hop:]``."""
+    S, k, m = samples.shape[0], kept.shape[1], samples.shape[1]
+    buf = np.empty((S, k + m))
+    buf[:, :k] = kept
+    emph = buf[:, k:]
+    emph[:, 0] = samples[:, 0].astype(np.float64) - cfg.preemphasis * prev
+    np.multiply(samples[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
+    np.subtract(samples[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
+    n = windows_completed(k, m, cfg)
+    # as_strided's view from the array constructor (its Python wrapper costs more than the
+    # buffering): buf is a new C-contiguous array.
+    windows = np.ndarray((S, n, cfg.win), np.float64, buf, 0, (buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize))
+    windows.flags.writeable = False
+    return buf, windows, n
+
+
 def push_windows_many(streams: list[FeatureStream], samples: np.ndarray) -> np.ndarray:
     """:meth:`FeatureStream.push_windows` of streams with the same settings and as many samples
     buffered, each given its row of (S, m) float32 ``samples`` (m > 0) -> (S, windows, win)
     read-only views, the same float64 pre-emphasis on each row as its own call."""
-    cfg, S, m = streams[0].cfg, samples.shape[0], samples.shape[1]
-    kept = len(streams[0]._buf)
-    buf = np.empty((S, kept + m))
-    buf[:, :kept] = np.array([fs._buf for fs in streams])
-    emph = buf[:, kept:]
-    emph[:, 0] = samples[:, 0].astype(np.float64) - cfg.preemphasis * np.array([fs._prev for fs in streams])
-    np.multiply(samples[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
-    np.subtract(samples[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
-    n_new = max(0, (kept + m - cfg.win) // cfg.hop + 1)
+    cfg, m = streams[0].cfg, samples.shape[1]
+    buf, windows, n_new = buffer_rows(np.array([fs._buf for fs in streams]),
+                                      np.array([fs._prev for fs in streams]), samples, cfg)
     for fs, row, last in zip(streams, buf, samples[:, -1].tolist()):
         fs._prev = last
         fs._samples_in += m
         fs._buf = row[n_new * cfg.hop:]
         fs._static_done += n_new
-    # as_strided's view from the array constructor (its Python wrapper costs more than the
-    # buffering): buf is a new C-contiguous array.
-    windows = np.ndarray((S, n_new, cfg.win), np.float64, buf, 0, (buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize))
-    windows.flags.writeable = False
     return windows
 
 
@@ -493,14 +516,10 @@ def push_static_many(streams: list[FeatureStream], statics: list[np.ndarray],
 
 
 def _all_steady(streams: list[FeatureStream], n: int) -> bool:
-    """Whether every stream (one settings object, no mean normalisation) keeps exactly the
-    2 * d statics before its next frame's deltas and finishes n frames with its new statics."""
+    """Whether every stream (one settings object) is :meth:`FeatureStream.steady` with n new
+    statics."""
     cfg = streams[0].cfg
-    d = cfg.delta_frames
-    if cfg.cmn_ms or not d or not n:
-        return False
-    return all(fs.cfg is cfg and fs._hist_start == fs._emitted - d >= 0 and len(fs._hist) == 2 * d
-               and fs._static_done - d - fs._emitted == n for fs in streams)
+    return n > 0 and all(fs.cfg is cfg and fs.steady(n) for fs in streams)
 
 
 def deltas_around(around: np.ndarray, n_rows: int, d: int, dim: int) -> np.ndarray:

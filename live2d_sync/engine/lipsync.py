@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from .audio import SILENT_PEAK, AudioError, Resampler, as_samples, check_sample_rate, iter_file_blocks
-from .features import (LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, deltas_around, push_static_many,
-                       push_windows_many)
+from .features import (LOG_ENERGY_INDEX, FeatureConfig, FeatureStream, buffer_rows, deltas_around, push_static_many,
+                       push_windows_many, windows_completed)
 from .model import VisemeModel, load_model
 from .timeline import (_QUEUE_HOPS, DB_PER_LOG, REST_CLASS, VOICE_OVER_FLOOR_DB, MinimumHold, NoiseFilter, RestOnSilence,
                        TimelineConfig, VoiceLevel, silence_level, voice_heard)
@@ -796,25 +796,44 @@ def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[
     number n (<= _QUEUE_HOPS) of new frames, done on (streams, n) arrays with the array path's
     own functions (:meth:`VoiceLevel.push_many`, :func:`silence_level`, :func:`_level_gain`),
     so every stream gets exactly its own call's values and state."""
-    ls0 = streams[0]
     frames = np.array(feats)                                                                # (S, n, dim)
     energy = frames[:, :, LOG_ENERGY_INDEX].astype(np.float64)                              # (S, n)
     peak, floor = VoiceLevel.push_many([ls._voice for ls in streams], energy)
-    silent = energy < silence_level(peak, floor, ls0.timeline)
+    silent, lifted = _silence_and_lift(streams[0], frames, energy, peak, floor)
     rows, silent_rows = np.stack([energy, floor], axis=2).tolist(), silent.tolist()
-    lifted = feats
-    if ls0.timeline.match_voice_level:
-        gains = _level_gain(peak, floor, ls0.features_cfg)
-        lift = np.count_nonzero(gains, axis=1).tolist()
-        if any(lift):
-            # _add_level_gain on every stream at once; a stream with no gain keeps its frames.
-            moved = _add_level_gain(frames.reshape(-1, frames.shape[2]), gains.reshape(-1), ls0.features_cfg)
-            moved = moved.reshape(frames.shape)
-            lifted = [moved[i] if lift[i] else f for i, f in enumerate(feats)]
     for i, ls in enumerate(streams):
         ls._level += rows[i]
         ls._silent += silent_rows[i]
     return list(zip(lifted, silent))
+
+
+def _silence_and_lift(ls0: "LipSync", frames: np.ndarray, energy: np.ndarray, peak: np.ndarray,
+                      floor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`LipSync._read_level`'s arithmetic on (S, n, dim) feature frames of streams with
+    ``ls0``'s settings, their (S, n) log-energy and voice and room levels -> ((S, n) silence,
+    the (S, n, dim) model input): match_voice_level on every stream at once, where a stream
+    with no gain keeps its frames."""
+    silent = energy < silence_level(peak, floor, ls0.timeline)
+    if ls0.timeline.match_voice_level:
+        gains = _level_gain(peak, floor, ls0.features_cfg)
+        lift = np.count_nonzero(gains, axis=1) > 0
+        if lift.any():
+            moved = _add_level_gain(frames.reshape(-1, frames.shape[2]), gains.reshape(-1), ls0.features_cfg)
+            return silent, np.where(lift[:, None, None], moved.reshape(frames.shape), frames)
+    return silent, frames
+
+
+def _quiet_runs(run: np.ndarray, since_reset: np.ndarray, silent: np.ndarray, reset_hops: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`LipSync._reset_points` and :meth:`LipSync._cuts`' refresh test on every stream:
+    (S,) quiet runs and hops since the state last started afresh, and the push's (S, n)
+    silence -> (the quiet runs after it, whether the push cuts the stream's LSTM state)."""
+    n = silent.shape[1]
+    cuts = REFRESH_HOPS - since_reset < n       # a refresh falls in this push
+    for j in range(n):
+        cuts |= run == reset_hops
+        run = np.where(silent[:, j], run + 1, 0)
+    return run, cuts
 
 
 def _windows_many(streams: list[tuple["LipSync", np.ndarray]]) -> list[np.ndarray]:
@@ -860,12 +879,9 @@ def _pieces_many(streams: list["LipSync"], reads: list) -> list[list[tuple[np.nd
     for (n, reset), idx in groups.items():
         if len(idx) < _MANY_STREAMS:
             continue
-        silent = np.array([reads[i][1] for i in idx])                      # (S, n)
-        run = np.array([streams[i]._quiet_run for i in idx], dtype=np.int64)
-        cuts = np.array([REFRESH_HOPS - streams[i]._since_reset < n for i in idx])   # a refresh falls here
-        for j in range(n):
-            cuts |= run == reset
-            run = np.where(silent[:, j], run + 1, 0)
+        run, cuts = _quiet_runs(np.array([streams[i]._quiet_run for i in idx], dtype=np.int64),
+                                np.array([streams[i]._since_reset for i in idx], dtype=np.int64),
+                                np.array([reads[i][1] for i in idx]), reset)
         for s, i in enumerate(idx):
             if cuts[s]:
                 continue
@@ -911,18 +927,14 @@ def push_many_blocks(streams: list[tuple["LipSync", np.ndarray]]) -> list[FrameB
     (:class:`_Bank`), so a round of them is array operations with no step per stream; the
     others, and a banked stream whose push is not the bank's, take the stages one by one."""
     out: list[FrameBlock | None] = [None] * len(streams)
-    staged = list(range(len(streams)))
     pre: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
     banks: dict[int, tuple[_Bank, list[int]]] = {}
     for i, (ls, _) in enumerate(streams):
         if ls._bank is not None:
             banks.setdefault(id(ls._bank), (ls._bank, []))[1].append(i)
-    if banks:
-        inside = set()
-        for bank, idx in banks.values():
-            inside.update(idx)
-            bank.round(streams, idx, out, pre)
-        staged = [i for i in staged if i not in inside or out[i] is None]
+    for bank, idx in banks.values():
+        bank.round(streams, idx, out, pre)
+    staged = [i for i, b in enumerate(out) if b is None]      # every stream no bank finished
     if staged:
         sub = [streams[i] for i in staged]
         for i, b in zip(staged, _push_staged(sub, {k: pre[i] for k, i in enumerate(staged) if i in pre})):
@@ -952,8 +964,7 @@ def _push_staged(streams: list[tuple["LipSync", np.ndarray]],
             parts.append(static[start:start + n])
             start += n
         n = len(windows[idx[0]])
-        stacked = static.reshape(len(idx), n, -1) if n and len(static) == n * len(idx) and all(
-            len(p) == n for p in parts) else None
+        stacked = static.reshape(len(idx), n, -1) if n and all(len(p) == n for p in parts) else None
         # Their deltas too: one pass over the rows of every stream with as many new frames.
         for j, f in zip(idx, push_static_many([sub[j][0]._features for j in idx], parts, stacked)):
             feats[todo[j]] = f
@@ -1097,18 +1108,13 @@ def _bank_key(ls: "LipSync", x) -> tuple | None:
     push at the model's rate (past its first hops, its deltas and noise filter filled, no hold
     pass, nothing to resample); None when it takes the stages one by one."""
     fs = ls._features
-    d = fs.cfg.delta_frames
     if (ls._round_key is None or ls._bank is not None or type(x) is not np.ndarray or x.dtype != np.float32
-            or x.ndim != 1 or not len(x) or not ls._same_rate or ls._finished or fs.finished or fs.cfg.cmn_ms
-            or not d or ls._hold.hold > 1 or not ls.timeline.noise_filter or ls._peak_db is None
+            or x.ndim != 1 or not len(x) or not ls._same_rate or ls._finished or fs.finished or not fs.steady()
+            or ls._hold.hold > 1 or not ls.timeline.noise_filter or ls._peak_db is None
             or ls._steps < ls.model.info.delay_hops or len(ls._hop_probs) != 1
             or len(ls._hop_level) != len(ls._hop_probs[0]) or len(ls._level) != len(ls._silent)
             or len(ls._final_labels) > _BANK_FINAL_HOPS or ls._final_start + len(ls._final_labels) != ls._hops_final
-            or fs._hist_start != fs._emitted - d or fs._emitted < d or len(fs._hist) != 2 * d
-            or fs._static_done - d != fs._emitted):
-        return None
-    n = (len(fs._buf) + len(x) - fs.cfg.win) // fs.cfg.hop + 1
-    if n <= 0 or n + len(ls._filter._pending) > _QUEUE_HOPS:
+            or not windows_completed(len(fs._buf), len(x), fs.cfg)):
         return None
     return (ls._round_key, len(x), len(fs._buf), len(ls._level), len(ls._filter._pending), len(ls._hop_probs[0]))
 
@@ -1140,7 +1146,7 @@ class _Bank:
         ls0 = members[0]
         self.key, self.ls0, self.m = key, ls0, key[1]
         cfg = ls0.features_cfg
-        self.n = (key[2] + self.m - cfg.win) // cfg.hop + 1          # hops a push finishes
+        self.n = windows_completed(key[2], self.m, cfg)                # hops a push finishes
         # Per-push steps of the counters in `count`: FeatureStream's samples, statics done, frames
         # emitted, first kept static; VoiceLevel's hops seen; LipSync's samples in and at the model rate.
         self.count_step = np.array([self.m, self.n, self.n, self.n, self.n, self.m, self.m], np.int64)
@@ -1190,8 +1196,7 @@ class _Bank:
             warm_rounds=np.zeros(S, np.int64))
         for name, axis in _BANK_ROWS:
             have = getattr(self, name)
-            setattr(self, name, rows[name] if have is None or not self.members
-                    else np.concatenate([have, rows[name]], axis=axis))
+            setattr(self, name, np.concatenate([have, rows[name]], axis=axis) if self.members else rows[name])
         for ls in members:
             ls._bank, ls._bank_row = self, len(self.members)
             self.members.append(ls)
@@ -1262,35 +1267,29 @@ class _Bank:
         samples, is let go first (it takes the stages one by one); one whose push cuts its LSTM
         state (a pause, a refresh) is let go after its features and level, given in ``pre``."""
         m = self.m
-        here: dict[int, int] = {}
+        here: dict[int, int] = {}                                       # row -> round index
         for i in idx:
             x = streams[i][1]
             if type(x) is np.ndarray and x.dtype == np.float32 and x.ndim == 1 and len(x) == m:
                 here[streams[i][0]._bank_row] = i
-        if len(here) < len(self.members):
-            self.release([ls for r, ls in enumerate(self.members) if r not in here])
-            here = {streams[i][0]._bank_row: i for i in here.values()}
         if len(here) < _MANY_STREAMS:
             self.release(list(self.members))
             return
-        order = [here[r] for r in range(len(self.members))]           # round index of each row
-        x = np.array([streams[i][1] for i in order])                    # (S, m) float32
-        bad = ~np.isfinite(x).all(axis=1)
-        if bad.any():                                                   # each says what is wrong
-            self.release([self.members[r] for r in np.flatnonzero(bad).tolist()])
-            order = [i for i, b in zip(order, bad.tolist()) if not b]
-            x = x[~bad]
-            if len(order) < _MANY_STREAMS:
+        rows = sorted(here)
+        x = np.array([streams[here[r]][1] for r in rows])               # (S, m) float32
+        good = np.isfinite(x).all(axis=1)                               # the others say what is wrong
+        if len(rows) < len(self.members) or not good.all():
+            # One release for the absent and the bad; the rows left keep their order.
+            keep = {r for r, g in zip(rows, good.tolist()) if g}
+            self.release([ls for r, ls in enumerate(self.members) if r not in keep])
+            rows, x = sorted(keep), x[good]
+            if len(rows) < _MANY_STREAMS:
                 self.release(list(self.members))
                 return
+        order = [here[r] for r in rows]                                 # round index of each row now
         feats, lifted, silent = self._front(x)
         n = self.n
-        # _pieces_many's count of each stream's quiet run, a hop at a time.
-        run = self.quiet
-        cuts = REFRESH_HOPS - self.since < n
-        for j in range(n):
-            cuts |= run == self.ls0._reset_hops
-            run = np.where(silent[:, j], run + 1, 0)
+        run, cuts = _quiet_runs(self.quiet, self.since, silent, self.ls0._reset_hops)
         if cuts.any():
             cut_rows = np.flatnonzero(cuts).tolist()
             for r in cut_rows:
@@ -1313,16 +1312,9 @@ class _Bank:
         """(S, m) float32 samples -> (features (S, n, dim), the model's input (S, n, dim), silence
         (S, n)): push_windows_many, the features, push_static_many and _read_level_many on the rows."""
         ls0, S, n = self.ls0, len(x), self.n
-        cfg, tl = ls0.features_cfg, ls0.timeline
-        kept = self.buf.shape[1]
-        buf = np.empty((S, kept + self.m))
-        buf[:, :kept] = self.buf
-        emph = buf[:, kept:]
-        emph[:, 0] = x[:, 0].astype(np.float64) - cfg.preemphasis * self.prev
-        np.multiply(x[:, :-1], cfg.preemphasis, out=emph[:, 1:], dtype=np.float64)
-        np.subtract(x[:, 1:], emph[:, 1:], out=emph[:, 1:], dtype=np.float64)
+        cfg = ls0.features_cfg
+        buf, windows, _ = buffer_rows(self.buf, self.prev, x, cfg)
         self.prev = x[:, -1].astype(np.float64)
-        windows = np.ndarray((S, n, cfg.win), np.float64, buf, 0, (buf.strides[0], cfg.hop * buf.itemsize, buf.itemsize))
         self.buf = buf[:, n * cfg.hop:]
         static = ls0._features.static_features(windows.reshape(S * n, cfg.win)).reshape(S, n, -1)
         around = np.concatenate([self.hist, static], axis=1)
@@ -1333,22 +1325,15 @@ class _Bank:
         energy = feats[:, :, LOG_ENERGY_INDEX].astype(np.float64)
         peak, floor, history = VoiceLevel.window_peaks(self.vhist, energy)
         self.vhist = history[:, n:]
-        silent = energy < silence_level(peak, floor, tl)
+        silent, lifted = _silence_and_lift(ls0, feats, energy, peak, floor)
         self.level = np.concatenate([self.level, np.stack([energy, floor], axis=2)], axis=1)
         self.silent = np.concatenate([self.silent, silent], axis=1)
-        lifted = feats
-        if tl.match_voice_level:
-            gains = _level_gain(peak, floor, cfg)
-            lift = np.count_nonzero(gains, axis=1) > 0
-            if lift.any():
-                moved = _add_level_gain(feats.reshape(-1, feats.shape[2]), gains.reshape(-1), cfg).reshape(feats.shape)
-                lifted = np.where(lift[:, None, None], moved, feats)
         return feats, lifted, silent
 
     def _back(self, lifted: np.ndarray) -> list[FrameBlock]:
         """The model's input (S, n, dim) -> each row's frame block: the LSTM from the rows'
         states, _finish_many's steps, then _emit_frames."""
-        ls0, n, Q = self.ls0, self.n, _BANK_FINAL_HOPS
+        ls0, n = self.ls0, self.n
         probs, (self.h, self.c) = ls0.model.run(lifted, (self.h, self.c))
         self.steps = self.steps + n
         new_level, new_silent = self.level[:, :n], self.silent[:, :n]
