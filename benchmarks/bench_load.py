@@ -16,6 +16,9 @@ websocket reads and writes, the protocol's Python, and with engine processes sen
 rounds and reading the answers), "of which engine processes" the children's (with ``--engine
 process``), the rest being the server's engine thread (with ``--engine thread``: the rounds
 themselves) and the few others. The client runs in this process, the server in another.
+"machine GFLOP/s" is this machine's float32 matrix product rate (``machine.matmul_gflops``)
+read just before the row: on a shared host it moves by up to 40 % within an hour, and the
+server's CPU figures move with it (docs/performance.md, the machine's speed).
 """
 from __future__ import annotations
 
@@ -24,6 +27,9 @@ import asyncio
 import bisect
 import json
 import os
+
+# Before numpy loads OpenBLAS: the machine's matmul rate is read on one thread, as serve runs.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import resource
 import sys
 import time
@@ -36,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_latency import speech  # noqa: E402
+from machine import matmul_gflops  # noqa: E402
 
 TARGET_P95_MS = 150.0
 
@@ -226,9 +233,9 @@ def main(argv=None) -> int:
         print(f"two replicas sharing rooms through {args.redis}: publishers on one, watchers on the other")
     print()
     print("|   N | p50 ms | p95 ms | p99 ms | lost frames | errors | server RSS MB | server CPU "
-          "| server CPU ms per stream-second | of which event loop | of which engine processes | client CPU | streams/round | audio/push ms | pass |")
+          "| server CPU ms per stream-second | of which event loop | of which engine processes | client CPU | streams/round | audio/push ms | machine GFLOP/s | pass |")
     print("|-----|--------|--------|--------|-------------|--------|---------------|------------|"
-          "---------------------------------|---------------------|---------------------------|------------|---------------|---------------|------|")
+          "---------------------------------|---------------------|---------------------------|------------|---------------|---------------|-----------------|------|")
     best = None
     for n in ns:
         extra = (["--engine", args.engine] if args.engine else []) + (["--loop", args.loop] if args.loop else []) + \
@@ -236,6 +243,7 @@ def main(argv=None) -> int:
             (["--engine-processes", str(args.engine_processes)] if args.engine_processes else []) + \
             (["--engine-fill", str(args.engine_fill)] if args.engine_fill else []) + \
             (["--engine-inline", str(args.engine_inline)] if args.engine_inline is not None else [])
+        gflops = matmul_gflops()
         common = ("--max-rooms", str(max(1000, n + 10)), "--max-connections", str(2 * n + 100), *extra)
         if args.redis:
             with ServerProcess(*common, "--redis", args.redis) as srv, \
@@ -267,12 +275,13 @@ def main(argv=None) -> int:
         kids_ms = 1000.0 * r["children_cpu_s"] / (n * args.seconds) \
             if "children_cpu_s" in r and args.engine != "thread" else None
         r["ok"] = ok
+        r["machine_gflops"] = gflops
         r["loadavg"] = os.getloadavg()
         rows.append(r)
         print(f"| {n:3d} | {r['p50']:6.1f} | {r['p95']:6.1f} | {r['p99']:6.1f} | {r['lost']:11d} | "
               f"{r['errors']:6d} | {r['rss_mb']:13.0f} | {100 * r['server_cpu']:9.0f}% | "
               f"{r['server_ms_per_stream_s']:31.2f} | {'-' if loop_ms is None else f'{loop_ms:.2f}':>19} | {'-' if kids_ms is None else f'{kids_ms:.2f}':>25} | {100 * r['client_cpu']:9.0f}% | {r['engine']['round_size_mean']:13} | "
-              f"{r['engine']['push_audio_ms_p50']:13} | {'yes' if ok else 'NO':>4} |", flush=True)
+              f"{r['engine']['push_audio_ms_p50']:13} | {gflops:15.0f} | {'yes' if ok else 'NO':>4} |", flush=True)
         if ok:
             best = r
         elif not args.all:
