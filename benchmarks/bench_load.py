@@ -17,8 +17,8 @@ rounds and reading the answers), "of which engine processes" the children's (wit
 process``), the rest being the server's engine thread (with ``--engine thread``: the rounds
 themselves) and the few others. The client runs in this process, the server in another.
 "machine GFLOP/s" is this machine's float32 matrix product rate (``machine.matmul_gflops``)
-read just before the row: on a shared host it moves by up to 40 % within an hour, and the
-server's CPU figures move with it (docs/performance.md, the machine's speed).
+read just before the row: on a shared host it fell by half within four minutes on 2026-12-25,
+and the server's CPU figures move with it (docs/performance.md, the machine's speed).
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
     python benchmarks/speed_by_hour.py --samples 12 --pause-s 150 --out speed.jsonl
     python docs/img/make_speed_plot.py speed.jsonl            # the plot of docs/performance.md
 
-On a shared host the same code reads up to 40 % slower from one hour to the next, and both
+On a shared host the machine's speed fell by half within four minutes on 2026-12-25, and both
 of issue 25's figures move with it. Each sample reads numpy's float32 matrix-product rate
 (``machine.matmul_gflops``, GFLOP per CPU second, one thread), then the export's whole-process
 CPU for 10 minutes of the pack's speech with its pauses and without them (three runs each, as

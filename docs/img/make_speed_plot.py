@@ -14,8 +14,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from make_load_plot import TARGET_CPU_MS  # noqa: E402  (issue 25's target, one place for both plots)
+
 HERE = Path(__file__).resolve().parent
-TARGET_CPU_MS = 6.0
 TARGET_EXPORT_X = 800.0
 
 
