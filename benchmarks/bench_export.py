@@ -53,10 +53,10 @@ def speech(real_dev: Path, minutes: float, pauses: bool = True) -> np.ndarray:
     return np.tile(one, reps)[: int(minutes * 60 * 16000)]
 
 
-def child_cpu(cmd, env=None) -> tuple[float, float]:
+def child_cpu(cmd, env=None, cwd=None) -> tuple[float, float]:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.time()
-    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    subprocess.run(cmd, check=True, capture_output=True, env=env, cwd=cwd)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), time.time() - t
 
@@ -86,7 +86,9 @@ def compare(a, other: Path, model_args: list[str]) -> None:
             for k in range(a.pairs):
                 for root in (this, other) if k % 2 == 0 else (other, this):
                     cmd = export_cmd(wav, Path(tmp) / "o.json", "json", model_args)
-                    cpu[root].append(child_cpu(cmd, dict(os.environ, PYTHONPATH=str(root)))[0])
+                    # In the checkout's folder: ``python -m`` puts the working folder first on
+                    # the path, before PYTHONPATH, so run from elsewhere both would be this one.
+                    cpu[root].append(child_cpu(cmd, dict(os.environ, PYTHONPATH=str(root)), cwd=root)[0])
             mt, mo = statistics.median(cpu[this]), statistics.median(cpu[other])
             ratio = statistics.median(t / o for t, o in zip(cpu[this], cpu[other]))
             print(f"| {'with its pauses' if pauses else 'without pauses'} | {mt:.3f} ({seconds / mt:.0f}x) | "

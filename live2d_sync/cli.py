@@ -369,14 +369,31 @@ def cmd_members(args) -> int:
     train = _train_module("splitting models")
     if train is None:
         return 2
-    from live2d_sync.engine.model import shipped_model_path
+    from live2d_sync.engine.model import shipped_float_model_path
 
     try:
-        written = train.split_ensemble(args.model or shipped_model_path(), args.output)
+        written = train.split_ensemble(args.model or shipped_float_model_path(), args.output)
     except (ValueError, OSError) as e:
         return _fail(str(e))
     for p in written:
         print(p)
+    return 0
+
+
+def cmd_quantize(args) -> int:
+    try:
+        from live2d_sync.training.quantize import quantize_onnx
+    except ImportError as e:
+        return _fail(f"quantize needs onnx: pip install -e '.[train]' ({e})")
+    from live2d_sync.engine.model import shipped_float_model_path
+
+    try:
+        report = quantize_onnx(args.model or shipped_float_model_path(), args.output, args.calibration, args.name)
+    except (ValueError, OSError, RuntimeError) as e:
+        return _fail(str(e))
+    print(f"wrote {report['path']}: int8 LSTMs, members {report['members']}; against the float model on the "
+          f"calibration audio, probabilities {report['mean_abs_diff']:.5f} apart on average, the same most "
+          f"likely class in {100 * report['argmax_agreement']:.2f} % of hops")
     return 0
 
 
@@ -585,6 +602,15 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("model", nargs="?", default=None, help="an ensemble (default: the shipped model)")
     a.add_argument("-o", "--output", required=True, help="folder for the member models")
     a.set_defaults(func=cmd_members)
+
+    q = sub.add_parser("quantize", help="a model with int8 LSTMs that still computes each stream alone "
+                                        "(the shipped model is made so; needs the 'train' extra)")
+    q.add_argument("model", nargs="?", default=None, help="a float model (default: the shipped model's float form)")
+    q.add_argument("-o", "--output", required=True)
+    q.add_argument("--calibration", nargs="+", required=True,
+                   help="wav files or folders of speech like the training data's, to set the input ranges")
+    q.add_argument("--name", default=None)
+    q.set_defaults(func=cmd_quantize)
 
     m = sub.add_parser("model", help="show the model's settings, lookahead and training record")
     m.add_argument("path", nargs="?", help="an .onnx model (default: the shipped one)")

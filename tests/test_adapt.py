@@ -38,20 +38,20 @@ def adapted(flite_dir, tmp_path_factory):
 
 
 def test_onnx_weights_load_into_torch_exactly():
-    """The shipped ensemble's members, loaded into torch (ONNX iofc gates -> torch ifgo), give
+    """The shipped float ensemble's members, loaded into torch (ONNX iofc gates -> torch ifgo), give
     onnxruntime's probabilities to 1e-5 on random features."""
     import torch
 
-    from live2d_sync.engine.model import VisemeModel, shipped_model_path
+    from live2d_sync.engine.model import VisemeModel, shipped_float_model_path
     from live2d_sync.training.train import _Ensemble, _load_onnx, _meta_of, _torch_from_onnx
 
-    proto = _load_onnx(shipped_model_path())
+    proto = _load_onnx(shipped_float_model_path())
     meta = _meta_of(proto)
     sizes = json.loads(meta["members"])
     members = [_torch_from_onnx(proto, k)[1].eval() for k in range(len(sizes))]
     weights = json.loads(meta["training"]).get("weights") or [1 / len(sizes)] * len(sizes)
     ens = _Ensemble(members, weights).eval()
-    ort = VisemeModel(shipped_model_path())
+    ort = VisemeModel(shipped_float_model_path())
     rng = np.random.default_rng(0)
     x = (rng.standard_normal((2, 150, ort.info.features.dim)) * 3).astype(np.float32)
     want, _ = ort.run(x, ort.initial_state(2))

@@ -120,10 +120,10 @@ def test_fine_tuning_starts_from_the_shipped_models_members_exactly(tmp_path):
     """The shipped ensemble splits into member models whose torch weights give its probabilities."""
     from dataclasses import replace
 
-    from live2d_sync.engine.model import shipped_model_path
+    from live2d_sync.engine.model import shipped_float_model_path
     from live2d_sync.training.train import onnx_architecture, split_ensemble, state_from_onnx
 
-    path = shipped_model_path()
+    path = shipped_float_model_path()
     shipped = VisemeModel(path)
     assert len(shipped.info.members) >= 2
     with pytest.raises(ValueError, match="ensemble"):

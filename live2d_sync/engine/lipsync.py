@@ -50,9 +50,10 @@ WARMUP_HOPS = 100
 BATCH_HOPS = 30000
 # Pieces run side by side, up to this many at once, so a call's buffers stay small.
 BATCH_ROWS = 16
-# Steps per model call in the fast path: longer calls cost no less per step, and ONNX Runtime
-# keeps memory for the largest call it has seen (16 rows x 512 steps of outputs: a few MB).
-CALL_STEPS = 512
+# Steps per model call in the fast path: a call's gate buffer (rows x steps x 4 x units) then
+# stays in cache, where 512 steps cost about a third more per step; 64 reads the same as 128
+# (docs/experiments.md, int8 LSTMs). ONNX Runtime keeps memory for the largest call it has seen.
+CALL_STEPS = 128
 
 
 # Every voice is brought to the level the model trained at: the loudest hop of its last few

@@ -18,7 +18,12 @@ import numpy as np
 
 from .features import FeatureConfig
 
-SHIPPED_MODEL = "live2d_sync_v6.onnx"
+# The model serve and export run: v6 with int8 LSTMs that compute each stream alone
+# (live2d-sync quantize; docs/model.md, "The int8 model").
+SHIPPED_MODEL = "live2d_sync_v6_int8.onnx"
+# The float model it was quantized from: where fine-tuning starts (adapt, train --init shipped,
+# members), since int8 weights cannot be trained further.
+SHIPPED_FLOAT_MODEL = "live2d_sync_v6.onnx"
 META_PREFIX = "live2d_sync."
 
 
@@ -41,6 +46,10 @@ class ModelInfo:
 
 def shipped_model_path() -> Path:
     return Path(str(resources.files("live2d_sync.engine") / "models" / SHIPPED_MODEL))
+
+
+def shipped_float_model_path() -> Path:
+    return Path(str(resources.files("live2d_sync.engine") / "models" / SHIPPED_FLOAT_MODEL))
 
 
 class VisemeModel:

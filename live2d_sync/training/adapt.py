@@ -165,15 +165,15 @@ def synthetic_corpus(cache: Path | None = None, log=print) -> Path:
 def adapt(folder: str | Path, out: str | Path, base: str | Path | None = None, cfg: AdaptConfig = AdaptConfig(),
           synthetic: list[str | Path] | None = None, name: str | None = None, log=print,
           minutes: float | None = None) -> dict:
-    """Fine-tune ``base`` (default: the shipped model) on the recordings of ``folder`` and
+    """Fine-tune ``base`` (default: the shipped model's float form) on the recordings of ``folder`` and
     write the adapted model to ``out``; returns a report. ``synthetic``: corpus folders to
     rehearse on (None: the cached flite corpus; [] : none, only the L2 pull). ``minutes``:
     use only the first that many minutes of the recordings (for measuring what more speech
     brings)."""
-    from live2d_sync.engine.model import shipped_model_path
+    from live2d_sync.engine.model import shipped_float_model_path
 
     t0 = time.time()
-    base = Path(base) if base and str(base) != "shipped" else shipped_model_path()
+    base = Path(base) if base and str(base) != "shipped" else shipped_float_model_path()
     proto = _load_onnx(base)
     meta = _meta_of(proto)
     sizes = json.loads(meta.get("members", "[]")) or [int(meta["hidden_size"])]

@@ -429,6 +429,10 @@ def onnx_architecture(path, member: int | None = None) -> dict:
     meta = _meta_of(path)
     if "hidden_size" not in meta:
         raise ValueError(f"{path} is not a live2d-sync model (no {META_PREFIX}hidden_size metadata)")
+    if "int8" in meta:
+        source = json.loads(meta["int8"]).get("from", "the float model it was made from")
+        raise ValueError(f"{path} has int8 LSTMs (live2d-sync quantize), which cannot be trained or "
+                         f"combined; use {source} and quantize the result")
     members = json.loads(meta.get("members", "[]"))
     if member is None and len(members) > 1:
         raise ValueError(f"{path} is an ensemble; split it into its members (live2d-sync members) "
@@ -601,9 +605,9 @@ def average_onnx(paths: list[str | Path], out: str | Path, name: str | None = No
 
 def _teacher(path, cfg: TrainConfig):
     """The teacher as an inference model, checked to compute what the student computes."""
-    from live2d_sync.engine.model import VisemeModel, shipped_model_path
+    from live2d_sync.engine.model import VisemeModel, shipped_float_model_path
 
-    path = shipped_model_path() if str(path) == "shipped" else path
+    path = shipped_float_model_path() if str(path) == "shipped" else path
     t = VisemeModel(path, threads=cfg.threads)
     if t.info.features != cfg.features:
         raise ValueError(f"teacher {path} computes other features than the model being trained")
@@ -663,8 +667,8 @@ def train(corpus_dirs: list[str | Path], out: str | Path, cfg: TrainConfig = Tra
 
     t0 = time.time()
     if init and str(init) == "shipped":
-        from live2d_sync.engine.model import shipped_model_path
-        init = shipped_model_path()
+        from live2d_sync.engine.model import shipped_float_model_path
+        init = shipped_float_model_path()
     init_proto = _load_onnx(init) if init and str(init).endswith(".onnx") else None
     init_ck = _load_checkpoint(init) if init and init_proto is None else None
     if init_proto is not None or init_ck is not None:

@@ -1,0 +1,81 @@
+"""The int8 model: each stream's numbers are its own, and it reads as the float model does."""
+import json
+
+import numpy as np
+import pytest
+
+from live2d_sync.cli import main
+from live2d_sync.engine.features import compute_features
+from live2d_sync.engine.model import VisemeModel, shipped_float_model_path, shipped_model_path
+
+pytest.importorskip("onnx", reason="quantizing needs the 'train' extra")
+
+from live2d_sync.training.quantize import check_rows_alone  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def speech_features(speech_16k):
+    return compute_features(speech_16k).astype(np.float32)
+
+
+def test_shipped_model_is_int8_and_says_what_it_came_from():
+    info = VisemeModel(shipped_model_path()).info
+    assert info.name.endswith("int8") and len(info.members) == 2
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(shipped_model_path())).metadata_props}
+    record = json.loads(meta["live2d_sync.int8"])
+    assert record["from"] == shipped_float_model_path().name
+    assert VisemeModel(shipped_float_model_path()).info.classes == info.classes
+
+
+def test_shipped_model_computes_each_stream_alone(speech_features):
+    """The same bits alone or beside other streams, in one call or cut into 1, 4 and 7 steps:
+    what makes a live stream give its export's frames (onnxruntime's own int8 LSTM does not)."""
+    check_rows_alone(shipped_model_path(), speech_features, steps=150)
+
+
+def test_other_streams_with_loud_or_odd_features_change_nothing(speech_features):
+    """A neighbour far outside the training range (clipped inputs, saturated units) in the same call."""
+    m = VisemeModel(shipped_model_path())
+    x = speech_features[None, :200]
+    alone, _ = m.run(x, m.initial_state(1))
+    loud = np.concatenate([x, 50 * x[:, ::-1], np.zeros_like(x)])
+    beside, _ = m.run(loud, m.initial_state(3))
+    assert np.array_equal(beside[0], alone[0])
+
+
+def test_int8_model_reads_as_its_float_model(speech_features):
+    q, f = VisemeModel(shipped_model_path()), VisemeModel(shipped_float_model_path())
+    x = speech_features[None]
+    pq, _ = q.run(x, q.initial_state(1))
+    pf, _ = f.run(x, f.initial_state(1))
+    assert np.abs(pq - pf).mean() < 0.003
+    assert (pq.argmax(-1) == pf.argmax(-1)).mean() > 0.97
+
+
+def test_quantize_writes_a_model_export_runs(tmp_path, real_dir, speech_wav, capsys):
+    out = tmp_path / "q.onnx"
+    assert main(["quantize", "-o", str(out), "--calibration", str(real_dir), "--name", "mine"]) == 0
+    assert "int8 LSTMs" in capsys.readouterr().out
+    m = VisemeModel(out)
+    assert m.info.name == "mine" and m.info.hidden_size == sum(m.info.members)
+    track = tmp_path / "t.json"
+    assert main(["export", str(speech_wav), "-o", str(track), "--model", str(out), "-q"]) == 0
+    assert json.loads(track.read_text())["mouthCues"]
+
+
+def test_quantize_refuses_what_it_cannot_use(tmp_path, real_dir, capsys):
+    assert main(["quantize", "-o", str(tmp_path / "q.onnx"), "--calibration", str(tmp_path)]) != 0
+    assert "no .wav files" in capsys.readouterr().err
+    assert main(["quantize", str(shipped_model_path()), "-o", str(tmp_path / "q.onnx"),
+                 "--calibration", str(real_dir)]) != 0
+    assert "already has int8 LSTMs" in capsys.readouterr().err
+    assert not (tmp_path / "q.onnx").exists()
+
+
+def test_training_tools_refuse_an_int8_model_and_name_its_float_one():
+    from live2d_sync.training.train import onnx_architecture
+
+    with pytest.raises(ValueError, match="int8.*" + shipped_float_model_path().name):
+        onnx_architecture(shipped_model_path(), member=0)
