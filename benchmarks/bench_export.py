@@ -168,7 +168,10 @@ def main():
         print(f"| {seconds / 60:.0f} min | {t_dec:.3f} | {t_feat:.3f} | {t_lstm:.3f} | {t_rows:.3f} | {t_all:.3f} "
               f"| {t_w:.3f} |")
         gflop = lstm_flops_per_hop(m.info.members, m.info.features.dim) * len(f) / 1e9
-        print(f"\nLSTM arithmetic: {gflop:.1f} GFLOP for {seconds / 60:.0f} min, run side by side at "
+        # An int8 model's multiply-adds are counted as float ones: the rate is then above the
+        # float32 matrix product's of the machine line.
+        kind = " (int8 multiply-adds, counted as float32 ones)" if m.info.int8 else ""
+        print(f"\nLSTM arithmetic: {gflop:.1f} GFLOP for {seconds / 60:.0f} min{kind}, run side by side at "
               f"{gflop / t_rows:.0f} GFLOP per CPU second")
 
 

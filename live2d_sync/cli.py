@@ -421,7 +421,7 @@ def cmd_model(args) -> int:
                       "members": list(info.members), "delay_hops": info.delay_hops,
                       "lookahead_ms": ls.lookahead_ms, "closed_gain": info.closed_gain,
                       "features": json.loads(info.features.to_json()), "classes": info.classes,
-                      "training": brief(info.training)}, indent=1))
+                      "int8": info.int8, "training": brief(info.training)}, indent=1))
     return 0
 
 

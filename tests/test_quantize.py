@@ -20,13 +20,10 @@ def speech_features(speech_16k):
 
 def test_shipped_model_is_int8_and_says_what_it_came_from():
     info = VisemeModel(shipped_model_path()).info
-    assert info.name.endswith("int8") and len(info.members) == 2
-    import onnx
-
-    meta = {p.key: p.value for p in onnx.load(str(shipped_model_path())).metadata_props}
-    record = json.loads(meta["live2d_sync.int8"])
-    assert record["from"] == shipped_float_model_path().name
-    assert VisemeModel(shipped_float_model_path()).info.classes == info.classes
+    assert info.int8 and info.int8["from"] == shipped_float_model_path().name and len(info.members) == 2
+    float_info = VisemeModel(shipped_float_model_path()).info
+    assert float_info.int8 is None and float_info.classes == info.classes
+    assert float_info.closed_gain == info.closed_gain and float_info.features == info.features
 
 
 def test_shipped_model_computes_each_stream_alone(speech_features):
@@ -79,3 +76,17 @@ def test_training_tools_refuse_an_int8_model_and_name_its_float_one():
 
     with pytest.raises(ValueError, match="int8.*" + shipped_float_model_path().name):
         onnx_architecture(shipped_model_path(), member=0)
+
+
+def test_one_member_quantizes_too(tmp_path, real_dir, speech_features):
+    """A single LSTM (no state split among members), as `members` writes one."""
+    pytest.importorskip("torch", reason="splitting an ensemble needs the 'train' extra")
+    from live2d_sync.training.quantize import quantize_onnx
+    from live2d_sync.training.train import split_ensemble
+
+    member = split_ensemble(shipped_float_model_path(), tmp_path)[0]
+    out = tmp_path / "member-int8.onnx"
+    report = quantize_onnx(member, out, [real_dir])
+    m, f = VisemeModel(out), VisemeModel(member)
+    assert m.info.members == (f.info.hidden_size + 2,) and report["argmax_agreement"] > 0.95
+    check_rows_alone(out, speech_features, steps=60)

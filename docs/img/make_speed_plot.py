@@ -1,7 +1,10 @@
 """docs/img/speed_by_hour.png: issue 25's two figures against the machine's speed, from the JSON
 lines `python benchmarks/speed_by_hour.py --out F` writes.
 
-    python docs/img/make_speed_plot.py docs/img/speed_by_hour/2026-12-25d.jsonl [--out docs/img/speed_by_hour.png]
+    python docs/img/make_speed_plot.py docs/img/speed_by_hour/2026-12-25f.jsonl \
+        --before docs/img/speed_by_hour/2026-12-25d.jsonl docs/img/speed_by_hour/2026-12-25e.jsonl
+
+``--before``: another release's samples, drawn in grey behind this one's.
 """
 from __future__ import annotations
 
@@ -23,14 +26,30 @@ TARGET_EXPORT_X = 800.0
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("samples", nargs="+", help="JSON lines files")
+    ap.add_argument("--before", nargs="*", default=[], help="the release before's JSON lines files")
     ap.add_argument("--out", default=str(HERE / "speed_by_hour.png"))
     args = ap.parse_args(argv)
-    recs = [json.loads(line) for p in args.samples for line in Path(p).read_text().splitlines() if line.strip()]
+
+    def read(paths):
+        return [json.loads(line) for p in paths for line in Path(p).read_text().splitlines() if line.strip()]
+
+    recs, before = read(args.samples), read(args.before)
     fig, (ax_load, ax_exp) = plt.subplots(1, 2, figsize=(11, 4.2))
-    # A sample's rate: the mean of its three readings (before the exports, before the load, after
-    # it); the bars span the three, since the rate moves within seconds.
+
+    def rate_of(rs):
+        # A sample's rate: the mean of its three readings (before the exports, before the load,
+        # after it); the bars span the three, since the rate moves within seconds.
+        return [(r["gflops_before"] + r["load_gflops"] + r["gflops_after"]) / 3 for r in rs]
+
+    if before:
+        old = rate_of(before)
+        ax_load.plot(old, [r["load_ms_per_stream_s"] for r in before], "o", color="0.75", ms=4,
+                     label="the release before")
+        ax_exp.plot(old, [r["export_x_with_pauses"] for r in before], "o", color="0.75", ms=4,
+                    label="the release before: medians, both kinds")
+        ax_exp.plot(old, [r["export_x_without_pauses"] for r in before], "o", color="0.75", ms=4)
     reads = [(r["gflops_before"], r["load_gflops"], r["gflops_after"]) for r in recs]
-    rate = [sum(g) / 3 for g in reads]
+    rate = rate_of(recs)
     span = [[x - min(g) for x, g in zip(rate, reads)], [max(g) - x for x, g in zip(rate, reads)]]
     ax_load.errorbar(rate, [r["load_ms_per_stream_s"] for r in recs], xerr=span, fmt="o", capsize=2,
                      label="40 streams, each with a watcher")
@@ -51,8 +70,9 @@ def main(argv=None) -> int:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     first, last = recs[0]["time"], recs[-1]["time"]
-    fig.suptitle(f"python benchmarks/speed_by_hour.py: {len(recs)} samples, {first} to {last[-8:]} (2 cores, one code)",
-                 fontsize=9)
+    also = f"; grey: {len(before)} samples of the release before" if before else ""
+    fig.suptitle(f"python benchmarks/speed_by_hour.py: {len(recs)} samples, {first} to {last[-8:]} "
+                 f"(2 cores, one code{also})", fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")

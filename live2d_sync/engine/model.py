@@ -42,6 +42,8 @@ class ModelInfo:
     closed_gain: float = 1.0
     # An ensemble's member LSTMs (units of each); one entry for a single model.
     members: tuple[int, ...] = ()
+    # For a model with int8 LSTMs (live2d-sync quantize): what it was made from and how; else None.
+    int8: dict | None = None
 
 
 def shipped_model_path() -> Path:
@@ -83,6 +85,7 @@ class VisemeModel:
                 closed_gain=float(meta.get(META_PREFIX + "closed_gain", "1.0")),
                 members=tuple(json.loads(meta.get(META_PREFIX + "members", "[]"))) or
                 (int(meta[META_PREFIX + "hidden_size"]),),
+                int8=json.loads(meta[META_PREFIX + "int8"]) if META_PREFIX + "int8" in meta else None,
             )
         except KeyError as e:
             raise ValueError(f"{self.path} is not a live2d-sync model (metadata {e} missing)") from None

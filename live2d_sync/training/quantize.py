@@ -169,12 +169,13 @@ def anchored_graph(model, features: np.ndarray, quantile: float = INPUT_RANGE_QU
         g.node.append(helper.make_node("Min", [f"anchor.{state}.max", f"anchor.{state}.hi"], [f"anchor.{state}"]))
         for u in users:
             u.input[:] = [f"anchor.{state}" if i == state else i for i in u.input]
-            if u.op_type == "Split":
-                split = _producer(g, u.input[1]) if len(u.input) > 1 and u.input[1] in {o for x in g.node for o in x.output} else None
-                if split is not None and split.op_type == "Constant":
-                    split.attribute[0].t.CopyFrom(numpy_helper.from_array(np.array(sizes, np.int64)))
-                elif len(u.input) > 1 and u.input[1] in inits:
-                    inits[u.input[1]].CopyFrom(numpy_helper.from_array(np.array(sizes, np.int64), u.input[1]))
+            if u.op_type == "Split":   # an ensemble's state, split among its members
+                sizes_in = u.input[1] if len(u.input) > 1 else ""
+                split = np.array(sizes, np.int64)
+                if sizes_in in inits:
+                    inits[sizes_in].CopyFrom(numpy_helper.from_array(split, sizes_in))
+                elif sizes_in and _producer(g, sizes_in).op_type == "Constant":
+                    _producer(g, sizes_in).attribute[0].t.CopyFrom(numpy_helper.from_array(split))
                 else:
                     raise ValueError("the model's state split has no sizes to change")
     g.initializer.extend(extra)
