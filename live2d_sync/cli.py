@@ -382,9 +382,11 @@ def cmd_members(args) -> int:
 
 def cmd_quantize(args) -> int:
     try:
+        import onnx  # noqa: F401  (onnxruntime's quantizer needs it; the runtime install has none)
+
         from live2d_sync.training.quantize import quantize_onnx
     except ImportError as e:
-        return _fail(f"quantize needs onnx: pip install -e '.[train]' ({e})")
+        return _fail(f"quantize needs the 'train' extra: pip install -e '.[train]' ({e})")
     from live2d_sync.engine.model import shipped_float_model_path
 
     try:

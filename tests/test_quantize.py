@@ -90,3 +90,12 @@ def test_one_member_quantizes_too(tmp_path, real_dir, speech_features):
     m, f = VisemeModel(out), VisemeModel(member)
     assert m.info.members == (f.info.hidden_size + 2,) and report["argmax_agreement"] > 0.95
     check_rows_alone(out, speech_features, steps=60)
+
+
+def test_quantize_without_onnx_says_so_in_one_line(monkeypatch, tmp_path, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnx", None)   # import -> ImportError
+    assert main(["quantize", "-o", str(tmp_path / "q.onnx"), "--calibration", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "train" in err and len(err.splitlines()) == 1
