@@ -10,7 +10,16 @@ from live2d_sync.engine.model import VisemeModel, shipped_float_model_path, ship
 
 pytest.importorskip("onnx", reason="quantizing needs the 'train' extra")
 
-from live2d_sync.training.quantize import check_rows_alone  # noqa: E402
+from live2d_sync.training.quantize import check_rows_alone, weights_as_uint8  # noqa: E402
+
+
+def _lstm_weights(path) -> dict:
+    import onnx
+    from onnx import numpy_helper
+
+    proto = onnx.load(str(path))
+    names = {n.input[i] for n in proto.graph.node if n.op_type == "DynamicQuantizeLSTM" for i in (1, 2, 9, 11)}
+    return {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer if t.name in names}
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +49,26 @@ def test_other_streams_with_loud_or_odd_features_change_nothing(speech_features)
     loud = np.concatenate([x, 50 * x[:, ::-1], np.zeros_like(x)])
     beside, _ = m.run(loud, m.initial_state(3))
     assert np.array_equal(beside[0], alone[0])
+
+
+def test_int8_weights_are_stored_as_uint8_so_every_cpu_computes_them_exactly(tmp_path):
+    """uint8 x int8 products saturate on x86 CPUs without VNNI (about 0.005 from the float model
+    instead of 0.0007); the shipped model and what quantize writes hold uint8 weights, and the
+    re-encoding keeps every weight's step."""
+    import onnx
+    from onnx import numpy_helper
+
+    shipped = _lstm_weights(shipped_model_path())
+    assert len(shipped) == 8 and all(a.dtype == np.uint8 for a in shipped.values())
+    proto = onnx.load(str(shipped_model_path()))
+    for t in proto.graph.initializer:           # back to int8, as onnxruntime's quantizer writes
+        if t.name in shipped:
+            t.CopyFrom(numpy_helper.from_array((shipped[t.name].astype(np.int16) - 128).astype(np.int8), t.name))
+    assert weights_as_uint8(proto) == 8
+    again = {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer if t.name in shipped}
+    assert all(np.array_equal(again[k], shipped[k]) for k in shipped)
+    zero_points = [a for k, a in shipped.items() if k.endswith("zero_point")]
+    assert zero_points and all((z == 128).all() for z in zero_points)
 
 
 def test_int8_model_reads_as_its_float_model(speech_features):
@@ -88,6 +117,7 @@ def test_one_member_quantizes_too(tmp_path, real_dir, speech_features):
     out = tmp_path / "member-int8.onnx"
     report = quantize_onnx(member, out, [real_dir])
     m, f = VisemeModel(out), VisemeModel(member)
+    assert all(a.dtype == np.uint8 for a in _lstm_weights(out).values())
     assert m.info.members == (f.info.hidden_size + 2,) and report["argmax_agreement"] > 0.95
     check_rows_alone(out, speech_features, steps=60)
 

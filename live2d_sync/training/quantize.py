@@ -15,6 +15,8 @@ and on how its audio was cut. This module fixes both ranges, so a row's numbers 
 
 Every tensor the LSTM quantizes then spans exactly [-1, 1], whatever else is in the call, and
 integer products are exact, so any row, batch and cut of the steps gives the same bits. The
+int8 weights are stored as uint8 (:func:`weights_as_uint8`), so that the products are exact on
+every CPU, not only on those with VNNI. The
 anchors' columns of every weight matrix are zero: they change no other unit. The float model
 stays the one training starts from (``adapt``, ``train --init``, ``members``).
 """
@@ -202,6 +204,28 @@ def _sort_nodes(g) -> None:
     g.node.extend(order)
 
 
+# DynamicQuantizeLSTM's inputs that hold quantized weights and their zero points (W, R).
+_WEIGHT_INPUTS = (1, 2, 9, 11)
+
+
+def weights_as_uint8(proto) -> int:
+    """Store the int8 LSTM weights of ``proto`` as uint8 around 128: the same steps (w + 128
+    with zero point 128), so the same model. On x86 CPUs without VNNI, onnxruntime adds uint8 x
+    int8 products in pairs in 16 bits, which saturate (two inputs near 255 times weights near
+    127); uint8 x uint8 products are widened first. Returns the tensors changed."""
+    _, _, numpy_helper = _onnx()
+    names = {n.input[i] for n in proto.graph.node if n.op_type == "DynamicQuantizeLSTM"
+             for i in _WEIGHT_INPUTS if i < len(n.input) and n.input[i]}
+    changed = 0
+    for t in proto.graph.initializer:
+        if t.name in names:
+            a = numpy_helper.to_array(t)
+            if a.dtype == np.int8:
+                t.CopyFrom(numpy_helper.from_array((a.astype(np.int16) + 128).astype(np.uint8), t.name))
+                changed += 1
+    return changed
+
+
 def check_rows_alone(path: str | Path, features: np.ndarray, steps: int = 400, seed: int = 0) -> None:
     """Raise unless a row's probabilities are the same bits alone and beside other rows, in
     one call and cut into calls of 1, 4 and 7 steps (what the anchors are for)."""
@@ -249,7 +273,7 @@ def quantize_onnx(src: str | Path, out: str | Path, calibration: list[str | Path
     sizes, ranges = anchored_graph(proto, feats, quantile, max_range)
     meta = {p.key: p.value for p in proto.metadata_props}
     info = {"from": Path(src).name, "from_name": meta.get(META_PREFIX + "name"),
-            "lstm_weights": "int8, per output unit", "inputs_and_state": "uint8, fixed ranges",
+            "lstm_weights": "int8 steps per output unit, stored as uint8 around 128", "inputs_and_state": "uint8, fixed ranges",
             "anchor_units": ANCHOR_UNITS, "input_range_quantile": quantile, "input_range_max": max_range,
             "calibration_frames": int(len(feats)), "created": time.strftime("%Y-%m-%d")}
     meta.update({META_PREFIX + "hidden_size": str(sum(sizes)), META_PREFIX + "members": json.dumps(sizes),
@@ -260,6 +284,7 @@ def quantize_onnx(src: str | Path, out: str | Path, calibration: list[str | Path
         quantize_dynamic(str(anchored), str(out), op_types_to_quantize=["LSTM"], per_channel=True,
                          weight_type=QuantType.QInt8)
     q = onnx.load(str(out))
+    weights_as_uint8(q)
     del q.metadata_props[:]
     for k, v in meta.items():
         q.metadata_props.add(key=k, value=v)
