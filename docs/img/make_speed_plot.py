@@ -4,7 +4,12 @@ lines `python benchmarks/speed_by_hour.py --out F` writes.
     python docs/img/make_speed_plot.py docs/img/speed_by_hour/2026-12-25f.jsonl \
         --before docs/img/speed_by_hour/2026-12-25d.jsonl docs/img/speed_by_hour/2026-12-25e.jsonl
 
-``--before``: another release's samples, drawn in grey behind this one's.
+``--before``: another release's samples, drawn in grey behind this one's (``--before-label``
+names them when they are another machine's, as for ``speed_by_hour_zen3.png``:
+
+    python docs/img/make_speed_plot.py docs/img/speed_by_hour/2026-12-25g.jsonl \
+        --before docs/img/speed_by_hour/2026-12-25f.jsonl --before-label "Zen 5 EPYC, fifth session" \
+        --title "2.4 GHz Zen 3 EPYC" --out docs/img/speed_by_hour_zen3.png
 """
 from __future__ import annotations
 
@@ -27,6 +32,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("samples", nargs="+", help="JSON lines files")
     ap.add_argument("--before", nargs="*", default=[], help="the release before's JSON lines files")
+    ap.add_argument("--before-label", default="the release before", help="what the grey samples are")
+    ap.add_argument("--title", default="", help="the machine, for the plot's title")
     ap.add_argument("--out", default=str(HERE / "speed_by_hour.png"))
     args = ap.parse_args(argv)
 
@@ -44,9 +51,9 @@ def main(argv=None) -> int:
     if before:
         old = rate_of(before)
         ax_load.plot(old, [r["load_ms_per_stream_s"] for r in before], "o", color="0.75", ms=4,
-                     label="the release before")
+                     label=args.before_label)
         ax_exp.plot(old, [r["export_x_with_pauses"] for r in before], "o", color="0.75", ms=4,
-                    label="the release before: medians, both kinds")
+                    label=f"{args.before_label}: medians, both kinds")
         ax_exp.plot(old, [r["export_x_without_pauses"] for r in before], "o", color="0.75", ms=4)
     reads = [(r["gflops_before"], r["load_gflops"], r["gflops_after"]) for r in recs]
     rate = rate_of(recs)
@@ -70,9 +77,10 @@ def main(argv=None) -> int:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
     first, last = recs[0]["time"], recs[-1]["time"]
-    also = f"; grey: {len(before)} samples of the release before" if before else ""
+    also = f"; grey: {len(before)} samples, {args.before_label}" if before else ""
+    where = f"{args.title}, " if args.title else ""
     fig.suptitle(f"python benchmarks/speed_by_hour.py: {len(recs)} samples, {first} to {last[-8:]} "
-                 f"(2 cores, one code{also})", fontsize=9)
+                 f"({where}2 cores, one code{also})", fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")
