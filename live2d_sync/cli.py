@@ -390,9 +390,12 @@ def cmd_quantize(args) -> int:
     from live2d_sync.engine.model import shipped_float_model_path
 
     try:
-        report = quantize_onnx(args.model or shipped_float_model_path(), args.output, args.calibration, args.name)
+        report = quantize_onnx(args.model or shipped_float_model_path(), args.output, args.calibration, args.name,
+                               vnni_out=args.vnni_output)
     except (ValueError, OSError, RuntimeError) as e:
         return _fail(str(e))
+    if args.vnni_output:
+        print(f"wrote {args.vnni_output}: the same steps stored as int8, for processors with VNNI")
     print(f"wrote {report['path']}: int8 LSTMs, members {report['members']}; against the float model on the "
           f"calibration audio, probabilities {report['mean_abs_diff']:.5f} apart on average, the same most "
           f"likely class in {100 * report['argmax_agreement']:.2f} % of hops")
@@ -612,6 +615,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--calibration", nargs="+", required=True,
                    help="wav files or folders of speech like the training data's, to set the input ranges")
     q.add_argument("--name", default=None)
+    q.add_argument("--vnni-output", default=None,
+                   help="also write the same model with its weights stored as int8, for processors with VNNI")
     q.set_defaults(func=cmd_quantize)
 
     m = sub.add_parser("model", help="show the model's settings, lookahead and training record")

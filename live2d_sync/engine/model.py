@@ -19,8 +19,12 @@ import numpy as np
 from .features import FeatureConfig
 
 # The model serve and export run: v6 with int8 LSTMs that compute each stream alone
-# (live2d-sync quantize; docs/model.md, "The int8 model").
+# (live2d-sync quantize; docs/model.md, "The int8 model"), its weights stored as uint8, which
+# every processor multiplies exactly.
 SHIPPED_MODEL = "live2d_sync_v6_int8.onnx"
+# The same weights stored as int8, for processors whose uint8 x int8 products onnxruntime adds
+# in 32 bits (VNNI), where that kernel is faster; elsewhere it adds pairs in 16 bits, saturating.
+SHIPPED_VNNI_MODEL = "live2d_sync_v6_int8_vnni.onnx"
 # The float model it was quantized from: where fine-tuning starts (adapt, train --init shipped,
 # members), since int8 weights cannot be trained further.
 SHIPPED_FLOAT_MODEL = "live2d_sync_v6.onnx"
@@ -46,8 +50,36 @@ class ModelInfo:
     int8: dict | None = None
 
 
+def cpu_flags() -> frozenset[str]:
+    """The processor's feature flags as Linux lists them (empty where there is no /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def int8_products_exact(flags: frozenset[str] | set[str]) -> bool:
+    """Whether onnxruntime adds uint8 x int8 products in 32 bits on a processor with these
+    flags: with AVX-512 (BW, DQ, VL) only where it has AVX512-VNNI, else where it has AVX-VNNI.
+    Elsewhere (AVX2, AVX-512 without VNNI) they are added in pairs in 16 bits; on ARM the
+    uint8 weights take the same dot-product kernel, so they lose nothing there."""
+    if {"avx512f", "avx512bw", "avx512dq", "avx512vl"} <= flags:
+        return "avx512_vnni" in flags
+    return "avx_vnni" in flags
+
+
+@lru_cache(maxsize=1)
+def _shipped_int8_file() -> str:
+    return SHIPPED_VNNI_MODEL if int8_products_exact(cpu_flags()) else SHIPPED_MODEL
+
+
 def shipped_model_path() -> Path:
-    return Path(str(resources.files("live2d_sync.engine") / "models" / SHIPPED_MODEL))
+    """The shipped model: the int8 file this processor computes exactly and fastest."""
+    return Path(str(resources.files("live2d_sync.engine") / "models" / _shipped_int8_file()))
 
 
 def shipped_float_model_path() -> Path:

@@ -206,6 +206,14 @@ def _sort_nodes(g) -> None:
 
 # DynamicQuantizeLSTM's inputs that hold quantized weights and their zero points (W, R).
 _WEIGHT_INPUTS = (1, 2, 9, 11)
+# How the weights are stored, in the model's int8 record.
+UINT8_WEIGHTS = "int8 steps per output unit, stored as uint8 around 128"
+VNNI_WEIGHTS = "int8 steps per output unit, stored as int8 (for processors with VNNI)"
+
+
+def _weight_tensors(proto) -> set[str]:
+    return {n.input[i] for n in proto.graph.node if n.op_type == "DynamicQuantizeLSTM"
+            for i in _WEIGHT_INPUTS if i < len(n.input) and n.input[i]}
 
 
 def weights_as_uint8(proto) -> int:
@@ -213,15 +221,23 @@ def weights_as_uint8(proto) -> int:
     with zero point 128), so the same model. On x86 CPUs without VNNI, onnxruntime adds uint8 x
     int8 products in pairs in 16 bits, which saturate (two inputs near 255 times weights near
     127); uint8 x uint8 products are widened first. Returns the tensors changed."""
+    return _shift_weights(proto, np.int8, np.uint8, 128)
+
+
+def weights_as_int8(proto) -> int:
+    """The reverse of :func:`weights_as_uint8`: the form that is exact, and faster, only where
+    onnxruntime adds uint8 x int8 products in 32 bits (VNNI; ``engine.model.int8_products_exact``)."""
+    return _shift_weights(proto, np.uint8, np.int8, -128)
+
+
+def _shift_weights(proto, src, dst, by: int) -> int:
     _, _, numpy_helper = _onnx()
-    names = {n.input[i] for n in proto.graph.node if n.op_type == "DynamicQuantizeLSTM"
-             for i in _WEIGHT_INPUTS if i < len(n.input) and n.input[i]}
-    changed = 0
+    names, changed = _weight_tensors(proto), 0
     for t in proto.graph.initializer:
         if t.name in names:
             a = numpy_helper.to_array(t)
-            if a.dtype == np.int8:
-                t.CopyFrom(numpy_helper.from_array((a.astype(np.int16) + 128).astype(np.uint8), t.name))
+            if a.dtype == src:
+                t.CopyFrom(numpy_helper.from_array((a.astype(np.int16) + by).astype(dst), t.name))
                 changed += 1
     return changed
 
@@ -250,8 +266,9 @@ def check_rows_alone(path: str | Path, features: np.ndarray, steps: int = 400, s
 
 def quantize_onnx(src: str | Path, out: str | Path, calibration: list[str | Path],
                   name: str | None = None, quantile: float = INPUT_RANGE_QUANTILE,
-                  max_range: float = INPUT_RANGE_MAX) -> dict:
-    """Write ``out``: the float model ``src`` with int8 LSTMs that compute each row alone.
+                  max_range: float = INPUT_RANGE_MAX, vnni_out: str | Path | None = None) -> dict:
+    """Write ``out``: the float model ``src`` with int8 LSTMs that compute each row alone
+    (and ``vnni_out``, when given: the same steps stored as int8, see :func:`weights_as_int8`).
 
     ``calibration``: wav files or folders whose features set each input dimension's range
     (speech like the training data's, not the audio the model is validated on). Returns a
@@ -273,7 +290,7 @@ def quantize_onnx(src: str | Path, out: str | Path, calibration: list[str | Path
     sizes, ranges = anchored_graph(proto, feats, quantile, max_range)
     meta = {p.key: p.value for p in proto.metadata_props}
     info = {"from": Path(src).name, "from_name": meta.get(META_PREFIX + "name"),
-            "lstm_weights": "int8 steps per output unit, stored as uint8 around 128", "inputs_and_state": "uint8, fixed ranges",
+            "lstm_weights": UINT8_WEIGHTS, "inputs_and_state": "uint8, fixed ranges",
             "anchor_units": ANCHOR_UNITS, "input_range_quantile": quantile, "input_range_max": max_range,
             "calibration_frames": int(len(feats)), "created": time.strftime("%Y-%m-%d")}
     meta.update({META_PREFIX + "hidden_size": str(sum(sizes)), META_PREFIX + "members": json.dumps(sizes),
@@ -290,6 +307,12 @@ def quantize_onnx(src: str | Path, out: str | Path, calibration: list[str | Path
         q.metadata_props.add(key=k, value=v)
     onnx.save(q, str(out))
     check_rows_alone(out, feats)
+    if vnni_out:
+        weights_as_int8(q)
+        for p in q.metadata_props:
+            if p.key == META_PREFIX + "int8":
+                p.value = json.dumps({**info, "lstm_weights": VNNI_WEIGHTS})
+        onnx.save(q, str(vnni_out))
     # How far the int8 probabilities are from the float ones, on the calibration audio.
     x = feats[None, :min(len(feats), 60_000)].astype(np.float32)
     want, _ = float_model.run(x, float_model.initial_state(1))
