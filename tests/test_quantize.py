@@ -11,7 +11,7 @@ from live2d_sync.engine.model import (SHIPPED_MODEL, SHIPPED_VNNI_MODEL, VisemeM
 
 pytest.importorskip("onnx", reason="quantizing needs the 'train' extra")
 
-from live2d_sync.training.quantize import check_rows_alone, weights_as_uint8  # noqa: E402
+from live2d_sync.training.quantize import _weight_tensors, check_rows_alone, weights_as_uint8  # noqa: E402
 
 
 def _lstm_weights(path) -> dict:
@@ -19,7 +19,7 @@ def _lstm_weights(path) -> dict:
     from onnx import numpy_helper
 
     proto = onnx.load(str(path))
-    names = {n.input[i] for n in proto.graph.node if n.op_type == "DynamicQuantizeLSTM" for i in (1, 2, 9, 11)}
+    names = _weight_tensors(proto)
     return {t.name: numpy_helper.to_array(t) for t in proto.graph.initializer if t.name in names}
 
 
@@ -93,14 +93,14 @@ def test_which_processors_take_the_int8_weights():
     assert int8_products_exact(frozenset(avx512 | {"avx512_vnni"}))              # Zen 4 and 5, Ice Lake
     assert int8_products_exact(frozenset(avx2 | {"avx_vnni"}))                   # Alder Lake's AVX-VNNI
     assert not int8_products_exact(frozenset(avx512 | {"avx_vnni"}))             # AVX-512 takes its own kernel
-    assert not int8_products_exact(frozenset({"fp", "asimd", "asimddp"}))        # ARM: uint8 loses nothing
+    assert not int8_products_exact(frozenset({"fp", "asimd", "asimddp"}))        # ARM: the uint8 file (not measured there)
     assert not int8_products_exact(frozenset())                                  # no /proc/cpuinfo
 
 
 def test_the_int8_weights_are_chosen_exactly_where_this_processor_adds_them_in_32_bits(speech_features):
     """On this machine: where the rule says int8 products are exact, the int8 file gives the
     uint8 file's probabilities; on an x86 processor where it says not, they differ (the
-    saturation it avoids; ARM computes both exactly)."""
+    saturation it avoids; off x86 nothing is asserted, as nothing was measured there)."""
     import platform
 
     x = speech_features[None]

@@ -65,8 +65,8 @@ def cpu_flags() -> frozenset[str]:
 def int8_products_exact(flags: frozenset[str] | set[str]) -> bool:
     """Whether onnxruntime adds uint8 x int8 products in 32 bits on a processor with these
     flags: with AVX-512 (BW, DQ, VL) only where it has AVX512-VNNI, else where it has AVX-VNNI.
-    Elsewhere (AVX2, AVX-512 without VNNI) they are added in pairs in 16 bits; on ARM the
-    uint8 weights take the same dot-product kernel, so they lose nothing there."""
+    Elsewhere (AVX2, AVX-512 without VNNI) they are added in pairs in 16 bits. Not x86 (ARM):
+    False, so the uint8 file, exact everywhere, is taken (neither file was measured there)."""
     if {"avx512f", "avx512bw", "avx512dq", "avx512vl"} <= flags:
         return "avx512_vnni" in flags
     return "avx_vnni" in flags

@@ -282,11 +282,11 @@ def quantize_onnx(src: str | Path, out: str | Path, calibration: list[str | Path
 
     t0 = time.time()
     float_model = VisemeModel(src)
-    if any(n.op_type == "DynamicQuantizeLSTM" for n in onnx.load(str(src)).graph.node):
+    proto = onnx.load(str(src))
+    if any(n.op_type == "DynamicQuantizeLSTM" for n in proto.graph.node):
         raise ValueError(f"{src} already has int8 LSTMs; quantize the float model it was made from")
     cfg = float_model.info.features
     feats = calibration_features([Path(p) for p in calibration], cfg)
-    proto = onnx.load(str(src))
     sizes, ranges = anchored_graph(proto, feats, quantile, max_range)
     meta = {p.key: p.value for p in proto.metadata_props}
     info = {"from": Path(src).name, "from_name": meta.get(META_PREFIX + "name"),
