@@ -4,7 +4,7 @@ from hypothesis import given, settings, strategies as st
 import pytest
 
 from live2d_sync.engine.features import (FeatureConfig, FeatureStream, compute_features, fill_mel_gap,
-                                  hop_centres_ms, mel_filterbank, vtlp_hz)
+                                  hop_centres_ms, mel_bands, mel_filterbank, vtlp_hz)
 
 
 def _stream(audio, sizes, cfg=FeatureConfig()):
@@ -145,3 +145,23 @@ def test_features_are_bit_identical_to_the_plain_formula(speech_16k):
     assert np.array_equal(compute_features(speech_16k), _plain_features(speech_16k))
     cfg = FeatureConfig(win_ms=40)  # a window longer than the FFT is cut to it
     assert np.array_equal(compute_features(speech_16k[:20000], cfg), _plain_features(speech_16k[:20000], cfg))
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.85, 1.15])
+def test_mel_product_by_bands_is_the_full_product_at_a_third_of_the_work(alpha):
+    """The filterbank's product, run as groups of filters over the bins they cover, gives the
+    full product's values (only products with zero are left out), warped or not."""
+    fb = mel_filterbank(FeatureConfig(), alpha).T
+    bands = mel_bands(fb)
+    assert [f.start for _, f, _ in bands] == [0, bands[0][1].stop, bands[1][1].stop]
+    assert bands[-1][1].stop == fb.shape[1]
+    work = sum((b.stop - b.start) * (f.stop - f.start) for b, f, _ in bands)
+    assert work < fb.size / 2.5
+    power = np.random.default_rng(0).random((64, fb.shape[0]))
+    out = np.full((64, fb.shape[1]), np.nan)
+    for b, f, block in bands:
+        np.matmul(power[:, b], block, out=out[:, f])
+    np.testing.assert_allclose(out, power @ fb, rtol=1e-14, atol=0)
+    # One group is the whole product over the bins any filter uses.
+    [(b, f, block)] = mel_bands(fb, 1)
+    assert f == slice(0, fb.shape[1]) and np.array_equal(block, fb[b])

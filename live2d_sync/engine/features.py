@@ -28,6 +28,9 @@ _BLOCK_FRAMES = 128
 # make a value depend on the chunk it was computed in; matrix products therefore always run on
 # a multiple of this many rows, zero-padded, so every call stays on the same kernels.
 _MATMUL_ROWS = 64
+# Groups of neighbouring mel filters whose product runs over only the FFT bins they cover
+# (:func:`mel_bands`): 3 take a third of the full product's multiply-adds.
+_MEL_BANDS = 3
 # rfft's ``out`` argument arrived in numpy 2.0; without it each block allocates its spectrum.
 _RFFT_OUT = int(np.__version__.split(".")[0]) >= 2
 
@@ -131,6 +134,46 @@ def mel_filterbank(cfg: FeatureConfig, vtlp_alpha: float = 1.0) -> np.ndarray:
     return fb
 
 
+def mel_bands(fb: np.ndarray, n_bands: int = _MEL_BANDS
+              ) -> tuple[tuple[slice, slice, np.ndarray], ...]:
+    """(n_bins, n_mels) filterbank -> its product split by consecutive filters: for each
+    group, (its bins, its filters, that (bins, filters) block), the split doing the fewest
+    multiply-adds. ``power @ fb`` is then the groups' ``power[:, bins] @ block`` side by side:
+    each triangle covers a few neighbouring bins, and only products with zero are left out.
+    """
+    n_bins, n_mels = fb.shape
+    nz = fb != 0
+    used = nz.any(axis=0)
+    first = np.where(used, nz.argmax(axis=0), n_bins).tolist()        # an empty filter needs no bins
+    end = np.where(used, n_bins - nz[::-1].argmax(axis=0), 0).tolist()
+
+    def span(a: int, b: int) -> tuple[int, int]:
+        lo, hi = min(first[a:b], default=0), max(end[a:b], default=0)
+        return (lo, hi) if lo < hi else (0, 0)
+
+    def cost(a: int, b: int) -> int:
+        lo, hi = span(a, b)
+        return (hi - lo) * (b - a)
+
+    k = max(1, min(n_bands, n_mels))
+    # best[g][b]: (cost, cuts) of filters 0..b-1 in g + 1 groups.
+    best = [[(cost(0, b), (0, b)) for b in range(n_mels + 1)]]
+    for g in range(1, k):
+        row = []
+        for b in range(n_mels + 1):
+            row.append(min(((best[g - 1][a][0] + cost(a, b), best[g - 1][a][1] + (b,))
+                            for a in range(g, b)), default=best[g - 1][b]))
+        best.append(row)
+    cuts = best[k - 1][n_mels][1]
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        lo, hi = span(a, b)
+        block = np.ascontiguousarray(fb[lo:hi, a:b])
+        block.flags.writeable = False
+        out.append((slice(lo, hi), slice(a, b), block))
+    return tuple(out)
+
+
 def dct_matrix(n_mfcc: int, n_mels: int) -> np.ndarray:
     """(n_mels, n_mfcc) orthonormal DCT-II basis."""
     n = np.arange(n_mels)[:, None]
@@ -173,19 +216,20 @@ def _scratch_for(cfg: "FeatureConfig") -> _Scratch:
     return s
 
 
-_shared_matrices: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_shared_matrices: dict[str, tuple[np.ndarray, tuple, np.ndarray]] = {}
 
 
-def _analysis_matrices(cfg: FeatureConfig, vtlp_alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(window (win,), mel filterbank (n_fft // 2 + 1, n_mels), DCT (n_mels, n_mfcc)) for the
-    settings: read-only and shared by every stream without warping (a server's hundred streams
-    keep one set), made afresh for each warp (training draws a new one per utterance)."""
+def _analysis_matrices(cfg: FeatureConfig, vtlp_alpha: float) -> tuple[np.ndarray, tuple, np.ndarray]:
+    """(window (win,), the mel filterbank (n_fft // 2 + 1, n_mels) as :func:`mel_bands`, DCT
+    (n_mels, n_mfcc)) for the settings: read-only and shared by every stream without warping
+    (a server's hundred streams keep one set), made afresh for each warp (training draws a new
+    one per utterance)."""
     key = cfg.to_json() if vtlp_alpha == 1.0 else None
     got = _shared_matrices.get(key) if key else None
     if got is None:
-        got = (np.hamming(cfg.win).astype(np.float64), mel_filterbank(cfg, vtlp_alpha).T.copy(),
+        got = (np.hamming(cfg.win).astype(np.float64), mel_bands(mel_filterbank(cfg, vtlp_alpha).T),
                dct_matrix(cfg.n_mfcc, cfg.n_mels))
-        for a in got:
+        for a in (got[0], got[2]):
             a.flags.writeable = False
         if key:
             _shared_matrices[key] = got
@@ -265,7 +309,8 @@ class FeatureStream:
         np.add(parts[:, 0::2], parts[:, 1::2], out=power[:n])
         power[n:] = 0.0
         mel = s.mel[:rows]
-        np.matmul(power, self._mel, out=mel)
+        for bins, filters, block in self._mel:
+            np.matmul(power[:, bins], block, out=mel[:, filters])
         np.log(np.maximum(mel, POWER_FLOOR, out=mel), out=mel)
         if self._gap:
             fill_mel_gap(mel[:n], *self._gap)
