@@ -602,3 +602,31 @@ def test_a_file_without_pauses_runs_in_pieces_that_show_what_one_long_run_shows(
     unbroken = track_samples(audio, 16000, 24, "rhubarb")
     assert np.mean(refreshed.viseme == unbroken.viseme) >= 0.995
     assert np.abs(refreshed.probabilities - unbroken.probabilities).max() < 0.1
+
+
+def test_hop_queue_gives_rows_in_order_whatever_form_they_came_in():
+    from live2d_sync.engine.lipsync import _HopQueue
+    q = _HopQueue([(1.0, 10.0), (2.0, 20.0)])
+    q.push(np.array([[3.0, 30.0], [4.0, 40.0], [5.0, 50.0]]))
+    q.push([(6.0, 60.0)])
+    assert len(q) == 6
+    assert q.take(1) == [(1.0, 10.0)]                     # all from a list: a list
+    assert np.array_equal(q.peek(), [[2, 20], [3, 30], [4, 40], [5, 50], [6, 60]])
+    assert len(q) == 5
+    got = q.take(3)                                       # across a list and an array
+    assert isinstance(got, np.ndarray) and np.array_equal(got, [[2, 20], [3, 30], [4, 40]])
+    assert np.array_equal(q.take(10), [[5, 50], [6, 60]]) and len(q) == 0
+    assert q.take(2) == [] and q.peek() == []
+
+
+@pytest.mark.parametrize("places", [2, 3])
+def test_rounded_is_round_on_every_frame_boundary_and_on_ties(places):
+    from live2d_sync.engine.lipsync import SUPPORTED_FPS, rounded
+    for fps in SUPPORTED_FPS:
+        t = np.arange(200_000) / float(fps)              # 2.8 hours at 60 fps
+        assert rounded(t, places) == [round(float(x), places) for x in t]
+    # Decimal ties, exact in binary (0.125) or a hair either side of it (0.135, 0.145).
+    ties = np.array([0.125, 0.375, 0.625, 0.135, 0.145, 1.005, 2.675, 0.0005, 0.0015])
+    assert rounded(ties, places) == [round(float(x), places) for x in ties]
+    x = np.random.default_rng(0).random(100_000) * 3600
+    assert rounded(x, places) == [round(float(v), places) for v in x]

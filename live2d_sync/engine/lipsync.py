@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 import weakref
+from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -183,6 +184,56 @@ def frames_of(block: FrameBlock, fps: int, mouth_set: str) -> list[Frame]:
 _DEFAULT_TIMELINE = TimelineConfig()
 
 
+
+class _HopQueue:
+    """Per-hop values waiting for a later stage, first in, first out. A live push brings a few
+    as Python values and takes a few; a file's block brings thousands as an array. Each part is
+    kept as it came, so neither pays for converting the other (docs/experiments.md: a file's
+    60,000 (log-energy, floor) pairs as Python lists cost its export 7 %)."""
+    __slots__ = ("_parts", "_len")
+
+    def __init__(self, rows=()):
+        self._parts: deque = deque()      # lists or arrays of rows, in order
+        self._len = 0
+        self.push(rows)
+
+    def __len__(self) -> int:
+        return self._len
+
+    def push(self, rows) -> None:
+        """Appends rows: a list (of values or tuples) or an array (rows on axis 0)."""
+        if len(rows):
+            self._parts.append(rows)
+            self._len += len(rows)
+
+    def take(self, n: int):
+        """Removes and returns the first n rows: a list when every one came in a list, else an
+        array (the lists' values converted, as np.array converts them)."""
+        parts, got = self._parts, []
+        n = min(n, self._len)
+        self._len -= n
+        while n:
+            p = parts[0]
+            if len(p) <= n:
+                got.append(parts.popleft())
+                n -= len(p)
+            else:
+                got.append(p[:n])
+                parts[0] = p[n:]
+                n = 0
+        if len(got) == 1:
+            return got[0]
+        if all(type(g) is list for g in got):
+            return [v for g in got for v in g]
+        return np.concatenate([np.asarray(g) for g in got])
+
+    def peek(self):
+        """Every row, left in place: a list or an array, as :meth:`take` would give them."""
+        rows = self.take(self._len)
+        self.push(rows)
+        return rows
+
+
 class LipSync:
     """Streaming lip sync for one voice. Not thread-safe; the model it uses is shared.
 
@@ -311,12 +362,11 @@ class LipSync:
         self._samples_model = 0       # at the model rate
         self._steps = 0               # feature frames through the model
         # (log-energy, room floor) and silence of the hops cut into pieces but not yet given
-        # their prediction, as Python lists (a live push adds a few and takes a few: no arrays
-        # to concatenate).
-        self._level: list[tuple[float, float]] = []
-        self._silent: list[bool] = []
+        # their prediction.
+        self._level = _HopQueue()
+        self._silent = _HopQueue()
         self._hop_probs: list[np.ndarray] = []  # canonical probabilities of hops not yet final
-        self._hop_level: list[tuple[float, float]] = []   # (log-energy, room floor) of those hops
+        self._hop_level = _HopQueue()           # (log-energy, room floor) of those hops
         self._hops_final = 0
         self._frames_out = 0
         self._final_labels = np.zeros(0, np.int64)
@@ -359,8 +409,8 @@ class LipSync:
         energy = feats[:, LOG_ENERGY_INDEX].astype(np.float64)
         peak, floor = self._voice(energy)
         silent = energy < silence_level(peak, floor, self.timeline)
-        self._level += np.column_stack([energy, floor]).tolist()
-        self._silent += silent.tolist()
+        self._level.push(np.column_stack([energy, floor]))
+        self._silent.push(silent)
         if self.timeline.match_voice_level:
             feats = match_voice_level(feats, peak, floor, self.features_cfg)
         return feats, silent
@@ -391,8 +441,8 @@ class LipSync:
                     g = g if g <= hi else hi
                     lift = lift or g != 0.0
                 gains.append(g)
-        self._level += rows
-        self._silent += silent
+        self._level.push(rows)
+        self._silent.push(silent)
         silent_a = np.array(silent, dtype=bool)
         if lift:
             feats = _add_level_gain(feats, gains, self.features_cfg)
@@ -481,8 +531,7 @@ class LipSync:
         skip = max(0, d - first)
         probs = probs[skip:]
         n = len(probs)
-        level, silent = self._level[:n], np.array(self._silent[:n], dtype=bool)
-        del self._level[:n], self._silent[:n]
+        level, silent = self._level.take(n), np.asarray(self._silent.take(n), dtype=bool)
         canon = probs @ self._to_canon
         # The canonical set's matrix is the canonical one: the same product, made once.
         set_probs = canon if self._set_is_canon else probs @ self._to_set
@@ -496,7 +545,7 @@ class LipSync:
     def _finalize_hops(self, labels, probs, level, final: bool) -> None:
         """Run the noise filter; append the hops it makes final."""
         self._hop_probs.append(probs)
-        self._hop_level += level
+        self._hop_level.push(level)
         out = self._filter.push(labels)
         if final:
             out = np.concatenate([out, self._filter.flush()])
@@ -504,10 +553,8 @@ class LipSync:
             return
         probs_all = self._hop_probs[0] if len(self._hop_probs) == 1 else np.concatenate(self._hop_probs)
         n = len(out)
-        level_all = self._hop_level[:n]
-        del self._hop_level[:n]
         self._hop_probs = [probs_all[n:]]
-        self._append_final(out, probs_all[:n], self._intensity(level_all[:n]))
+        self._append_final(out, probs_all[:n], self._intensity(self._hop_level.take(n)))
 
     # --- frame level -----------------------------------------------------------------------
 
@@ -715,22 +762,31 @@ class Track:
 
     def cues(self) -> list[tuple[float, float, str]]:
         """Runs of equal shape as (start_s, end_s, name), contiguous from 0 to the end."""
-        out = []
         n = len(self.viseme)
         if not n:
             return [(0.0, round(self.duration_ms / 1000.0, 3), self.names[0])] if self.duration_ms > 0 else []
-        change = (np.flatnonzero(np.diff(self.viseme)) + 1).tolist()
-        starts = [0] + change
-        ends = change + [n]
-        end_s = self.duration_ms / 1000.0
-        fps, names = self.fps, self.names
-        # Python ints and floats: the same divisions and roundings as on numpy scalars, at a
-        # fraction of the cost per cue.
-        for a, b, v in zip(starts, ends, self.viseme[starts].tolist()):
-            s = a / fps
-            e = end_s if b == n else b / fps
-            out.append((round(s, 3), round(s if s > e else e, 3), names[v]))
-        return out
+        change = np.flatnonzero(np.diff(self.viseme)) + 1
+        starts = np.concatenate([[0], change])
+        # The same divisions as on Python ints (both exact in float64, the quotient rounded once).
+        s = starts / float(self.fps)
+        e = np.append(change / float(self.fps), self.duration_ms / 1000.0)
+        names = self.names
+        return list(zip(rounded(s, 3), rounded(np.maximum(s, e), 3),
+                        [names[v] for v in self.viseme[starts].tolist()]))
+
+
+def rounded(values: np.ndarray, places: int) -> list[float]:
+    """[round(v, places) for v in values] on float64 values, without a call per value: rint of
+    the scaled value is that decimal wherever it lies clear of a tie (the product's rounding
+    is far smaller than the margin); the few near a tie are left to round() itself, which
+    decides them on the exact binary value."""
+    v = np.asarray(values, np.float64)
+    scale = 10.0 ** places
+    x = v * scale
+    out = (np.rint(x) / scale).tolist()
+    for i in np.flatnonzero(np.abs(x - np.floor(x) - 0.5) < 1e-6).tolist():
+        out[i] = round(float(v[i]), places)
+    return out
 
 
 def _run_rows(model: VisemeModel, rows: list[tuple[np.ndarray, tuple]],
@@ -803,8 +859,8 @@ def _read_level_many(streams: list["LipSync"], feats: list[np.ndarray]) -> list[
     silent, lifted = _silence_and_lift(streams[0], frames, energy, peak, floor)
     rows, silent_rows = np.stack([energy, floor], axis=2).tolist(), silent.tolist()
     for i, ls in enumerate(streams):
-        ls._level += rows[i]
-        ls._silent += silent_rows[i]
+        ls._level.push(rows[i])
+        ls._silent.push(silent_rows[i])
     return list(zip(lifted, silent))
 
 
@@ -1067,27 +1123,26 @@ def _finish_many(streams: list["LipSync"], probs: list[np.ndarray]) -> None:
     levels, silent = [], []
     for ls in streams:
         ls._steps += n
-        levels.append(ls._level[:n])
-        silent.append(ls._silent[:n])
-        del ls._level[:n], ls._silent[:n]
+        levels.append(ls._level.take(n))
+        silent.append(ls._silent.take(n))
     canon, labels = _decide_rows(ls0, np.array(probs), np.array(silent, dtype=bool))
     # _finalize_hops: the noise filter, then the mouth opening of the hops it made final.
     decided = NoiseFilter.push_many([ls._filter for ls in streams], labels)     # (S, k)
     S, k = decided.shape
     before = np.array([ls._hop_probs[0] for ls in streams])              # (S, L0', classes)
     probs_all = np.concatenate([before, canon], axis=1)
-    rows = [ls._hop_level + lv for ls, lv in zip(streams, levels)]
+    for ls, lv in zip(streams, levels):
+        ls._hop_level.push(lv)
     if not k:
         for s, ls in enumerate(streams):
             ls._hop_probs = [probs_all[s]]
-            ls._hop_level = rows[s]
         return
-    opening, peak = _openings_rows(ls0, np.array([r[:k] for r in rows], dtype=np.float64).reshape(S, k, 2),
+    opening, peak = _openings_rows(ls0, np.array([ls._hop_level.take(k) for ls in streams], dtype=np.float64
+                                                 ).reshape(S, k, 2),
                                    np.array([ls._peak_db for ls in streams], dtype=np.float64))
     for s, (ls, pk) in enumerate(zip(streams, peak.tolist())):
         ls._peak_db = pk
         ls._hop_probs = [probs_all[s, k:]]
-        ls._hop_level = rows[s][k:]
         ls._append_final(decided[s], probs_all[s, :k], opening[s])
 
 
@@ -1176,8 +1231,8 @@ class _Bank:
         rows = dict(
             buf=np.array([fs._buf for fs in fss]), prev=np.array([fs._prev for fs in fss], np.float64),
             hist=np.array([fs._hist for fs in fss]), vhist=np.array([ls._voice._history() for ls in members]),
-            level=np.array([ls._level for ls in members], np.float64).reshape(S, -1, 2),
-            silent=np.array([ls._silent for ls in members], bool).reshape(S, -1),
+            level=np.array([ls._level.peek() for ls in members], np.float64).reshape(S, -1, 2),
+            silent=np.array([ls._silent.peek() for ls in members], bool).reshape(S, -1),
             quiet=np.array([ls._quiet_run for ls in members], np.int64),
             since=np.array([ls._since_reset for ls in members], np.int64),
             steps=np.array([ls._steps for ls in members], np.int64),
@@ -1186,7 +1241,7 @@ class _Bank:
             h=np.concatenate([ls._state[0] for ls in members], axis=1),
             c=np.concatenate([ls._state[1] for ls in members], axis=1),
             hop_probs=np.array([ls._hop_probs[0] for ls in members]),
-            hop_level=np.array([ls._hop_level for ls in members], np.float64).reshape(S, -1, 2),
+            hop_level=np.array([ls._hop_level.peek() for ls in members], np.float64).reshape(S, -1, 2),
             pend=np.array([ls._filter._pending for ls in members], np.int64).reshape(S, -1),
             cur=np.array([ls._filter._current for ls in members], np.int64),
             peak=np.array([ls._peak_db for ls in members], np.float64),
@@ -1229,10 +1284,10 @@ class _Bank:
          ls._samples_in, ls._samples_model) = self.count[r].tolist()
         fs._buf, fs._prev, fs._hist = self.buf[r].copy(), float(self.prev[r]), self.hist[r].copy()
         v._hist, v._recent, v._queues_current = self.vhist[r].copy(), [], False
-        ls._level, ls._silent = self.level[r].tolist(), self.silent[r].tolist()
+        ls._level, ls._silent = _HopQueue(self.level[r].tolist()), _HopQueue(self.silent[r].tolist())
         ls._quiet_run, ls._since_reset, ls._steps = int(self.quiet[r]), int(self.since[r]), int(self.steps[r])
         ls._state = (self.h[:, r:r + 1].copy(), self.c[:, r:r + 1].copy())
-        ls._hop_probs, ls._hop_level = [self.hop_probs[r].copy()], self.hop_level[r].tolist()
+        ls._hop_probs, ls._hop_level = [self.hop_probs[r].copy()], _HopQueue(self.hop_level[r].tolist())
         ls._filter._pending, ls._filter._current = self.pend[r].tolist(), int(self.cur[r])
         ls._peak_db = float(self.peak[r])
         hops_final, frames_out = int(self.hops_final[r]), int(self.frames_out[r])

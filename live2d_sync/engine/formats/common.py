@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..lipsync import Track
+from ..lipsync import Track, rounded
 
 
 def seconds(t: float) -> str:
@@ -24,15 +24,17 @@ def sound_file(track: Track) -> str:
 def rhubarb_cues(track: Track):
     # Rhubarb cues are on a 10 ms grid; rounding our frame boundaries to it can make a
     # one-frame cue at 60 fps collapse, so empty cues are merged away.
+    cues = track.cues()
+    if not cues:
+        return []
+    starts, ends, values = zip(*cues)
     out = []
-    for s, e, v in track.cues():
-        s2, e2 = round(s, 2), round(e, 2)
+    for s2, e2, v in zip(rounded(starts, 2), rounded(ends, 2), values):
         if out and (e2 <= s2 or out[-1][2] == v):
             last = out[-1]
             if e2 > last[1]:
                 out[-1] = (last[0], e2, last[2])
             continue
         out.append((s2, e2, v))
-    if out:
-        out[0] = (0.0, out[0][1], out[0][2])
+    out[0] = (0.0, out[0][1], out[0][2])
     return out
