@@ -56,8 +56,13 @@ def cache_bytecode(checkout=None) -> str:
     import importlib.util
     from pathlib import Path
     packages = ("live2d_sync", "server")
-    roots = ([Path(checkout) / p for p in packages] if checkout is not None else
-             [importlib.util.find_spec(p).submodule_search_locations[0] for p in packages])
+    if checkout is not None:
+        roots = [Path(checkout) / p for p in packages]
+    else:
+        # Where they are imported from; this checkout's own when they are not installed.
+        specs = [importlib.util.find_spec(p) for p in packages]
+        roots = [spec.submodule_search_locations[0] if spec else Path(__file__).resolve().parents[1] / p
+                 for spec, p in zip(specs, packages)]
     for root in roots:
         compileall.compile_dir(str(root), quiet=1)
     set_ = "PYTHONDONTWRITEBYTECODE is set here; " if os.environ.get("PYTHONDONTWRITEBYTECODE") else ""
