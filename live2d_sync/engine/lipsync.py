@@ -184,12 +184,10 @@ def frames_of(block: FrameBlock, fps: int, mouth_set: str) -> list[Frame]:
 _DEFAULT_TIMELINE = TimelineConfig()
 
 
-
 class _HopQueue:
     """Per-hop values waiting for a later stage, first in, first out. A live push brings a few
     as Python values and takes a few; a file's block brings thousands as an array. Each part is
-    kept as it came, so neither pays for converting the other (docs/experiments.md: a file's
-    60,000 (log-energy, floor) pairs as Python lists cost its export 7 %)."""
+    kept as it came, so neither pays for converting the other."""
     __slots__ = ("_parts", "_len")
 
     def __init__(self, rows=()):
