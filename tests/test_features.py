@@ -165,3 +165,20 @@ def test_mel_product_by_bands_is_the_full_product_at_a_third_of_the_work(alpha):
     # One group is the whole product over the bins any filter uses.
     [(b, f, block)] = mel_bands(fb, 1)
     assert f == slice(0, fb.shape[1]) and np.array_equal(block, fb[b])
+
+
+@pytest.mark.parametrize("n", [4, 6, 130])
+def test_statics_of_many_streams_read_in_place_equal_their_rows_one_by_one(speech_16k, n):
+    """A round's (streams, n, win) windows, views into each stream's buffer, give the statics
+    their rows give as one (rows, win) array, bit for bit, whatever the blocks."""
+    from live2d_sync.engine.features import buffer_rows
+    cfg = FeatureConfig()
+    S, m = 37, n * cfg.hop
+    x = np.resize(speech_16k, S * m).reshape(S, m).astype(np.float32)   # the clip repeated
+    kept = np.random.default_rng(1).standard_normal((S, cfg.win - cfg.hop))
+    _, windows, got_n = buffer_rows(kept, np.zeros(S), x, cfg)
+    assert got_n == n and windows.shape == (S, n, cfg.win)
+    fs = FeatureStream(cfg)
+    many = fs.static_features(windows)
+    assert many.shape == (S, n, 14)
+    assert np.array_equal(many.reshape(S * n, 14), fs.static_features(np.ascontiguousarray(windows).reshape(S * n, cfg.win)))

@@ -12,6 +12,7 @@ Frame ``i`` describes hop ``i``, the 10 ms from ``i * hop_ms`` to ``(i + 1) * ho
 from __future__ import annotations
 
 import json
+import math
 import threading
 from dataclasses import asdict, dataclass, field
 
@@ -288,16 +289,21 @@ class FeatureStream:
         return self._emitted
 
     def _static_into(self, frames: np.ndarray, out: np.ndarray) -> None:
-        """(n, win) pre-emphasised samples (n <= _BLOCK_FRAMES) -> MFCC + log-energy into (n, 14) ``out``."""
+        """(n, win) pre-emphasised samples, or (streams, n, win), at most _BLOCK_FRAMES frames
+        in all -> MFCC + log-energy into (frames, 14) ``out``, a C-contiguous block."""
         cfg, s = self.cfg, _scratch_for(self.cfg)
-        n = len(frames)
+        lead = frames.shape[:-1]
+        n = math.prod(lead)
         rows = -(-n // _MATMUL_ROWS) * _MATMUL_ROWS
         energy = out[:, LOG_ENERGY_INDEX]
-        np.einsum("ij,ij->i", frames, frames, out=energy)
+        if len(lead) == 1:
+            np.einsum("ij,ij->i", frames, frames, out=energy)
+        else:  # the streams' rows read where they lie in their buffer, not copied out first
+            np.einsum("sij,sij->si", frames, frames, out=out.reshape(*lead, N_STATIC)[..., LOG_ENERGY_INDEX])
         np.log(np.maximum(energy, POWER_FLOOR, out=energy), out=energy)
         padded = s.padded[:n]
         k = min(cfg.win, cfg.n_fft)  # a window longer than the FFT is cut to it, as rfft's n= does
-        np.multiply(frames[:, :k], self._window[:k], out=padded[:, :k])
+        np.multiply(frames[..., :k], self._window[:k], out=padded.reshape(*lead, cfg.n_fft)[..., :k])
         if _RFFT_OUT:
             spec = np.fft.rfft(padded, axis=1, out=s.spec[:n])
         else:
@@ -320,12 +326,22 @@ class FeatureStream:
         out[:, :cfg.n_mfcc] = mfcc[:n]
 
     def static_features(self, windows: np.ndarray) -> np.ndarray:
-        """(n, win) windows -> (n, 14) statics, in cache-sized blocks.
+        """(n, win) windows -> (n, 14) statics, or (streams, n, win) -> (streams, n, 14), in
+        cache-sized blocks.
 
         An FFT over minutes of frames at once runs far slower per frame than in blocks; rows
         are independent, so neither the blocks nor which stream a row came from change values
         (a batcher may stack many streams' windows into one call).
         """
+        if windows.ndim == 3:
+            S, n = windows.shape[:2]
+            if not 0 < n <= _BLOCK_FRAMES:
+                return self.static_features(windows.reshape(S * n, windows.shape[2])).reshape(S, n, N_STATIC)
+            out = np.empty((S, n, N_STATIC))
+            flat, per = out.reshape(S * n, N_STATIC), _BLOCK_FRAMES // n     # whole streams per block
+            for i in range(0, S, per):
+                self._static_into(windows[i:i + per], flat[i * n:(i + per) * n])
+            return out
         out = np.empty((len(windows), N_STATIC))
         for i in range(0, len(windows), _BLOCK_FRAMES):
             self._static_into(windows[i:i + _BLOCK_FRAMES], out[i:i + _BLOCK_FRAMES])

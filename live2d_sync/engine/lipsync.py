@@ -1370,7 +1370,7 @@ class _Bank:
         buf, windows, _ = buffer_rows(self.buf, self.prev, x, cfg)
         self.prev = x[:, -1].astype(np.float64)
         self.buf = buf[:, n * cfg.hop:]
-        static = ls0._features.static_features(windows.reshape(S * n, cfg.win)).reshape(S, n, -1)
+        static = ls0._features.static_features(windows)
         around = np.concatenate([self.hist, static], axis=1)
         self.hist = around[:, n:]
         feats = deltas_around(around, n, cfg.delta_frames, cfg.dim)
