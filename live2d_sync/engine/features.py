@@ -145,33 +145,34 @@ def mel_bands(fb: np.ndarray, n_bands: int = _MEL_BANDS
     n_bins, n_mels = fb.shape
     nz = fb != 0
     used = nz.any(axis=0)
-    first = np.where(used, nz.argmax(axis=0), n_bins).tolist()        # an empty filter needs no bins
-    end = np.where(used, n_bins - nz[::-1].argmax(axis=0), 0).tolist()
-
-    def span(a: int, b: int) -> tuple[int, int]:
-        lo, hi = min(first[a:b], default=0), max(end[a:b], default=0)
-        return (lo, hi) if lo < hi else (0, 0)
-
-    def cost(a: int, b: int) -> int:
-        lo, hi = span(a, b)
-        return (hi - lo) * (b - a)
-
-    k = max(1, min(n_bands, n_mels))
-    # best[g][b]: (cost, cuts) of filters 0..b-1 in g + 1 groups.
-    best = [[(cost(0, b), (0, b)) for b in range(n_mels + 1)]]
-    for g in range(1, k):
-        row = []
-        for b in range(n_mels + 1):
-            row.append(min(((best[g - 1][a][0] + cost(a, b), best[g - 1][a][1] + (b,))
-                            for a in range(g, b)), default=best[g - 1][b]))
-        best.append(row)
-    cuts = best[k - 1][n_mels][1]
+    first = np.where(used, nz.argmax(axis=0), n_bins)                # an empty filter needs no bins
+    end = np.where(used, n_bins - nz[::-1].argmax(axis=0), 0)
+    # The bins filters a..b-1 cover, for every a < b, and that group's multiply-adds: (a, b).
+    j = np.arange(n_mels)
+    in_group = j[None, :] >= j[:, None]
+    lo = np.zeros((n_mels + 1, n_mels + 1), np.int64)
+    hi = np.zeros_like(lo)
+    lo[:-1, 1:] = np.minimum.accumulate(np.where(in_group, first, n_bins), axis=1)
+    hi[:-1, 1:] = np.maximum.accumulate(np.where(in_group, end, 0), axis=1)
+    lo, hi = np.where(lo < hi, lo, 0), np.where(lo < hi, hi, 0)
+    cost = np.full(lo.shape, np.inf)
+    cost[:-1, 1:] = np.where(in_group, (hi - lo)[:-1, 1:] * (j[None, :] + 1 - j[:, None]), np.inf)
+    # The fewest multiply-adds of filters 0..b-1 in g + 1 groups, and where its last group starts.
+    best, starts = cost[0], []
+    for _ in range(1, max(1, min(n_bands, n_mels))):
+        total = best[:, None] + cost
+        starts.append(total.argmin(axis=0))
+        best = total.min(axis=0)
+    cuts = [n_mels]
+    for start in reversed(starts):
+        cuts.insert(0, int(start[cuts[0]]))
+    cuts.insert(0, 0)
     out = []
     for a, b in zip(cuts[:-1], cuts[1:]):
-        lo, hi = span(a, b)
-        block = np.ascontiguousarray(fb[lo:hi, a:b])
+        lo_, hi_ = int(lo[a, b]), int(hi[a, b])
+        block = np.ascontiguousarray(fb[lo_:hi_, a:b])
         block.flags.writeable = False
-        out.append((slice(lo, hi), slice(a, b), block))
+        out.append((slice(lo_, hi_), slice(a, b), block))
     return tuple(out)
 
 
